@@ -1,0 +1,389 @@
+"""The fixed-rate shared-autonomy loop and its clocks.
+
+Each tick: sample the newest input, read the robot, compute the robot's
+command and the arbitrated output (paper, "System implementation"), apply the
+goal rule and the safety limits, command the robot, compute the disagreement
+angle (paper, "Metrics"), and hand one ``Sample`` to the recorder. Nothing in a
+tick waits on the network or on storage.
+
+Two clocks drive it: ``RealTimeClock`` sleeps to each deadline (then spins the
+last fraction of a millisecond, for sub-millisecond jitter), ``SimulatedClock``
+jumps to it, so tests and simulations run as fast as the computer allows with
+the very same tick.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from typing import Protocol
+
+import numpy as np
+import numpy.typing as npt
+
+from backend.control.arbitration import (
+    Vec3,
+    arbitrate3,
+    disagreement_angle3,
+    goal_rule3,
+    robot_command3,
+)
+from backend.control.limits import Workspace, clamp_speed3, clamp_to_workspace3, is_stale
+from backend.control.sample import Sample
+from backend.inputs.joystick import DEFAULT_DEADZONE, joystick_to_velocity3
+from backend.inputs.state import InputSource
+from backend.robots.base import Robot
+from backend.storage.recorder import Recorder
+from sim.tasks import WORKSPACE_MAX, WORKSPACE_MIN
+
+log = logging.getLogger(__name__)
+
+FloatArray = npt.NDArray[np.float64]
+_ZERO3 = np.zeros(3)
+_ZERO3.flags.writeable = False
+_ZERO_VEC: Vec3 = (0.0, 0.0, 0.0)
+
+
+class Clock(Protocol):
+    """Loop time in seconds, and a way to wait for a deadline on it."""
+
+    def now(self) -> float:
+        """Current time (s)."""
+        ...
+
+    def sleep_until(self, deadline: float) -> None:
+        """Return at ``deadline`` (s) or as soon after it as possible."""
+        ...
+
+
+class RealTimeClock:
+    """Wall time from a monotonic counter; sleeps, then spins the last ``spin_s`` seconds.
+
+    ``time.sleep`` alone wakes up to a millisecond late; spinning the last
+    0.3 ms costs that much CPU per tick and brings lateness to microseconds.
+    """
+
+    def __init__(self, *, spin_s: float = 0.0003) -> None:
+        self.spin_s = spin_s
+        self._t0 = time.perf_counter()
+
+    def now(self) -> float:
+        """Seconds since the clock was made."""
+        return time.perf_counter() - self._t0
+
+    def sleep_until(self, deadline: float) -> None:
+        """Sleep until ``spin_s`` before ``deadline``, then spin to it."""
+        remaining = deadline - self.now() - self.spin_s
+        if remaining > 0:
+            time.sleep(remaining)
+        while self.now() < deadline:
+            pass
+
+
+class SimulatedClock:
+    """Time that jumps to each deadline: the loop runs as fast as it can compute."""
+
+    def __init__(self, start: float = 0.0) -> None:
+        self._now = start
+
+    def now(self) -> float:
+        """The last deadline reached (s)."""
+        return self._now
+
+    def sleep_until(self, deadline: float) -> None:
+        """Jump to ``deadline`` (never backwards)."""
+        self._now = max(self._now, deadline)
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """What the loop needs to know; the defaults are the paper's values.
+
+    Speeds in m/s, distances in m, times in s. ``alpha_fixed`` set means alpha
+    is fixed (perception test); None means the participant's dial sets it,
+    starting at ``alpha_initial`` until the first input arrives.
+    """
+
+    rate_hz: float = 500.0
+    v_max: float = 0.1
+    slow_radius: float = 0.05
+    goal_tol: float = 0.005
+    input_timeout_s: float = 0.1
+    deadzone: float = DEFAULT_DEADZONE
+    alpha_fixed: float | None = None
+    alpha_initial: float = 0.5
+    #: The TCP safety box (m, base frame): the study scene's, around the table's task area.
+    workspace: Workspace = field(
+        default_factory=lambda: Workspace(
+            lo=tuple(float(c) for c in WORKSPACE_MIN),  # type: ignore[arg-type]
+            hi=tuple(float(c) for c in WORKSPACE_MAX),  # type: ignore[arg-type]
+        )
+    )
+
+    def __post_init__(self) -> None:
+        checks = {
+            "rate_hz": self.rate_hz > 0,
+            "v_max": self.v_max > 0,
+            "slow_radius": self.slow_radius > 0,
+            "goal_tol": self.goal_tol >= 0,
+            "input_timeout_s": self.input_timeout_s > 0,
+            "deadzone": 0 <= self.deadzone < 1,
+            "alpha_initial": 0 <= self.alpha_initial <= 1,
+            "alpha_fixed": self.alpha_fixed is None or 0 <= self.alpha_fixed <= 1,
+        }
+        bad = [name for name, ok in checks.items() if not ok]
+        if bad:
+            values = ", ".join(f"{n}={getattr(self, n)!r}" for n in bad)
+            raise ValueError(f"invalid loop settings: {values}")
+
+    @property
+    def period_s(self) -> float:
+        """The control period (s)."""
+        return 1.0 / self.rate_hz
+
+
+@dataclass(slots=True)
+class TickTiming:
+    """Where the last tick's time went (ns): reads, decisions, command, recording."""
+
+    read_ns: int = 0
+    decide_ns: int = 0
+    command_ns: int = 0
+    record_ns: int = 0
+
+    @property
+    def total_ns(self) -> int:
+        """The whole tick (ns)."""
+        return self.read_ns + self.decide_ns + self.command_ns + self.record_ns
+
+
+@dataclass
+class RunStats:
+    """What ``ControlLoop.run`` measured: one entry per tick, times in s."""
+
+    ticks: int = 0
+    missed_ticks: int = 0
+    #: Start time of each tick on the loop clock (s).
+    tick_starts: list[float] = field(default_factory=list)
+    #: How late each tick started after its deadline (s).
+    lateness: list[float] = field(default_factory=list)
+    #: Compute time of each tick (ns).
+    compute_ns: list[int] = field(default_factory=list)
+
+
+class ControlLoop:
+    """The shared-autonomy control loop over one robot, one input source and one recorder.
+
+    ``p_goal`` is the trial's pre-grasp goal (m, base frame). ``on_tick`` is
+    called with every sample after it is recorded (the scripted participant
+    perceives the arm through it). ``latest`` holds the newest sample for
+    readers on other threads (the 3D view); it is replaced, never mutated.
+    """
+
+    def __init__(
+        self,
+        robot: Robot,
+        inputs: InputSource,
+        recorder: Recorder,
+        p_goal: npt.ArrayLike,
+        *,
+        config: LoopConfig | None = None,
+        clock: Clock | None = None,
+        on_tick: Callable[[Sample], None] | None = None,
+    ) -> None:
+        self.robot = robot
+        self.inputs = inputs
+        self.recorder = recorder
+        self.config = config or LoopConfig()
+        self.clock: Clock = clock or SimulatedClock()
+        self.on_tick = on_tick
+        self.p_goal = np.array(p_goal, dtype=float).reshape(3)
+        self.latest: Sample | None = None
+        self.timing = TickTiming()
+        self._tick = 0
+        self._alpha = (
+            self.config.alpha_fixed
+            if self.config.alpha_fixed is not None
+            else self.config.alpha_initial
+        )
+        self._grasp_was_down = False
+        self._stop = threading.Event()
+        #: While True (the emergency stop), every tick commands zero and no grasp starts.
+        self.halted = False
+
+    @property
+    def p_goal(self) -> FloatArray:
+        """The trial's pre-grasp goal (m, base frame, shape (3,)); set it between ticks."""
+        return self._p_goal
+
+    @p_goal.setter
+    def p_goal(self, value: npt.ArrayLike) -> None:
+        goal = np.array(value, dtype=float).reshape(3)
+        if not np.all(np.isfinite(goal)):
+            raise ValueError(f"p_goal must be finite, got {goal}")
+        goal.flags.writeable = False
+        self._p_goal = goal
+        self._p_goal3: Vec3 = (float(goal[0]), float(goal[1]), float(goal[2]))
+
+    @property
+    def alpha(self) -> float:
+        """The alpha the next tick starts from (fixed, or the dial's newest valid value)."""
+        return self._alpha
+
+    def set_alpha_mode(self, alpha_fixed: float | None, alpha_initial: float = 0.5) -> None:
+        """Fix alpha (``alpha_fixed``), or hand it to the dial starting at ``alpha_initial``.
+
+        Takes effect at the next tick; call it from the loop's own thread (a
+        ``before_tick`` hook) or while the loop is not running.
+        """
+        self.config = replace(self.config, alpha_fixed=alpha_fixed, alpha_initial=alpha_initial)
+        self._alpha = alpha_fixed if alpha_fixed is not None else alpha_initial
+
+    def request_stop(self) -> None:
+        """Ask ``run`` to return after the current tick (thread-safe)."""
+        self._stop.set()
+
+    def tick(self, t: float) -> Sample:
+        """Run one control tick at loop time ``t`` (s) and return its sample."""
+        cfg = self.config
+        t0 = time.perf_counter_ns()
+        inp = self.inputs.read(t)
+        state = self.robot.read_state()
+        t1 = time.perf_counter_ns()
+
+        input_age = math.inf if inp is None else t - inp.t_read
+        stale = is_stale(input_age, cfg.input_timeout_s)
+        if inp is not None and not stale and cfg.alpha_fixed is None:
+            self._alpha = inp.alpha
+        alpha = self._alpha
+        px, py, pz = state.p_tcp.tolist()
+        p_tcp: Vec3 = (px, py, pz)
+        # A robot reporting a non-finite position gets no motion command at all.
+        invalid_state = not (math.isfinite(px) and math.isfinite(py) and math.isfinite(pz))
+        if invalid_state:
+            p_tcp = _ZERO_VEC
+        p_goal = self._p_goal3
+        a_user = _ZERO_VEC if inp is None else joystick_to_velocity3(inp, cfg.v_max, cfg.deadzone)
+        a_robot = robot_command3(p_tcp, p_goal, cfg.v_max, cfg.slow_radius, cfg.goal_tol)
+        grasping = state.grasp_phase.running
+        halted = self.halted
+        if stale or grasping or halted or invalid_state:
+            a_out = _ZERO_VEC
+            goal_limited = speed_limited = workspace_limited = False
+        else:
+            a_out = arbitrate3(a_user, a_robot, alpha)
+            a_out, goal_limited = goal_rule3(a_out, a_user, a_robot, p_tcp, p_goal, cfg.goal_tol)
+            a_out, speed_limited = clamp_speed3(a_out, cfg.v_max)
+            a_out, workspace_limited = clamp_to_workspace3(
+                a_out, p_tcp, cfg.workspace, cfg.period_s
+            )
+        grasp_down = inp is not None and not stale and not halted and inp.grasp
+        press = grasp_down and not self._grasp_was_down
+        self._grasp_was_down = grasp_down
+        a_out_arr = np.array(a_out)
+        t2 = time.perf_counter_ns()
+
+        if press and not grasping and self.robot.start_grasp():
+            log.info("grasp started at t=%.3f s, TCP at %s", t, p_tcp)
+        if halted:
+            self.robot.stop()
+            v_sent = _ZERO3
+        else:
+            v_sent = self.robot.command_velocity(a_out_arr, cfg.period_s)
+        t3 = time.perf_counter_ns()
+
+        sample = Sample(
+            tick=self._tick,
+            t=t,
+            alpha=alpha,
+            joy_x=0.0 if inp is None else inp.x,
+            joy_y=0.0 if inp is None else inp.y,
+            joy_twist=0.0 if inp is None else inp.twist,
+            grasp_button=grasp_down,
+            input_age=input_age,
+            a_user=np.array(a_user),
+            a_robot=np.array(a_robot),
+            a_out=a_out_arr,
+            v_sent=v_sent,
+            theta_d=disagreement_angle3(a_out, a_user),
+            p_tcp=state.p_tcp,
+            quat_tcp=state.quat_tcp,
+            q=state.q,
+            dq=state.dq,
+            gripper_opening=state.gripper_opening,
+            grasp_phase=state.grasp_phase.value,
+            stale_input=stale,
+            speed_limited=speed_limited,
+            workspace_limited=workspace_limited,
+            goal_limited=goal_limited,
+            estop=halted,
+        )
+        self.recorder.append(sample)
+        self.latest = sample
+        self._tick += 1
+        t4 = time.perf_counter_ns()
+        timing = self.timing
+        timing.read_ns, timing.decide_ns = t1 - t0, t2 - t1
+        timing.command_ns, timing.record_ns = t3 - t2, t4 - t3
+        if self.on_tick is not None:
+            self.on_tick(sample)
+        return sample
+
+    def run(
+        self,
+        *,
+        duration_s: float | None = None,
+        max_ticks: int | None = None,
+        until: Callable[[Sample], bool] | None = None,
+        stats: RunStats | None = None,
+        before_tick: Callable[[float], None] | None = None,
+    ) -> RunStats:
+        """Tick at ``config.rate_hz`` until a limit, ``until`` or a stop request ends the run.
+
+        A tick that cannot start before its successor's deadline is missed: the
+        loop skips to the next deadline rather than bursting to catch up, and
+        counts it in ``RunStats.missed_ticks``. ``before_tick(t)`` runs on the
+        loop's thread before each tick (the place to apply requests from other
+        threads). The arm is stopped on return, whatever the reason (an
+        exception included).
+        """
+        stats = stats or RunStats()
+        period = self.config.period_s
+        clock = self.clock
+        start = clock.now()
+        n = 0  # deadline index since start
+        self._stop.clear()
+        try:
+            while not self._stop.is_set():
+                if max_ticks is not None and stats.ticks >= max_ticks:
+                    break
+                deadline = start + n * period
+                if duration_s is not None and deadline - start >= duration_s - 1e-12:
+                    break
+                clock.sleep_until(deadline)
+                t = clock.now()
+                late = t - deadline
+                if late >= period:
+                    skipped = int(late // period)
+                    stats.missed_ticks += skipped
+                    log.warning("loop %.2f ms late: skipped %d tick(s)", late * 1e3, skipped)
+                    n += skipped
+                    late -= skipped * period
+                if before_tick is not None:
+                    before_tick(t)
+                sample = self.tick(t)
+                stats.ticks += 1
+                stats.tick_starts.append(t)
+                stats.lateness.append(late)
+                stats.compute_ns.append(self.timing.total_ns)
+                n += 1
+                if until is not None and until(sample):
+                    break
+        finally:
+            if self.robot.connected:
+                self.robot.stop()
+        return stats

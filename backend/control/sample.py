@@ -1,0 +1,56 @@
+"""One control tick, as recorded: what came in, what was decided, what the arm did."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+FloatArray = npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True, slots=True)
+class Sample:
+    """The record of one control tick.
+
+    Times are in seconds on the loop's clock; vectors are in the robot's base
+    frame (x forward, y left, z up). ``a_user``, ``a_robot`` and ``a_out`` are
+    TCP velocities in m/s, shape (3,): the user's command, the robot's command,
+    and the command sent after arbitration, the goal rule and the safety
+    limits. ``v_sent`` is what the driver reports it actually sent. ``theta_d``
+    is the disagreement angle between ``a_out`` and ``a_user`` (rad; NaN when
+    either is zero). Joystick axes and ``alpha`` are as read (the loop's alpha,
+    fixed or dial). ``input_age`` is the age of the input used (s; inf when
+    there was none).
+    """
+
+    tick: int
+    t: float
+    alpha: float
+    joy_x: float
+    joy_y: float
+    joy_twist: float
+    grasp_button: bool
+    input_age: float
+    a_user: FloatArray
+    a_robot: FloatArray
+    a_out: FloatArray
+    v_sent: FloatArray
+    theta_d: float
+    p_tcp: FloatArray
+    quat_tcp: FloatArray
+    q: FloatArray
+    dq: FloatArray
+    gripper_opening: float
+    grasp_phase: str
+    #: The newest input was older than the loop's input timeout (or absent): zero command.
+    stale_input: bool
+    #: The speed limit scaled the command down.
+    speed_limited: bool
+    #: The workspace box removed part of the command.
+    workspace_limited: bool
+    #: The goal rule (slow down and stop at the goal) changed the command.
+    goal_limited: bool
+    #: The emergency stop was engaged: zero command.
+    estop: bool = False

@@ -1,0 +1,157 @@
+"""The interface every robot driver honours: the MuJoCo twin now, a Kinova Gen3 later.
+
+A driver is stateful hardware (or its stand-in) behind a connection: every
+call but ``connect`` requires one, and says so when it is missing. Commands
+are TCP velocities in the base frame; ``command_velocity`` returns what was
+actually sent after the driver's own limits, so the loop records the truth.
+A driver declares the control rate it wants (the twin steps physics at 500 Hz;
+the Gen3's Kortex twist commands run at about 40 Hz), and the loop runs at it.
+"""
+
+from __future__ import annotations
+
+import enum
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+FloatArray = npt.NDArray[np.float64]
+
+
+class RobotError(RuntimeError):
+    """A robot driver failed; the message says what to do next."""
+
+
+class RobotNotConnectedError(RobotError):
+    """A call that needs a connection came before ``connect()`` or after ``disconnect()``."""
+
+
+class GraspPhase(enum.Enum):
+    """Where the grasp action stands: the paper's button press runs approach, close, lift."""
+
+    IDLE = "idle"
+    APPROACH = "approach"
+    CLOSE = "close"
+    LIFT = "lift"
+    SUCCEEDED = "succeeded"
+    FAILED = "failed"
+
+    @property
+    def running(self) -> bool:
+        """Whether the grasp action is moving the arm (user commands are ignored)."""
+        return self in (GraspPhase.APPROACH, GraspPhase.CLOSE, GraspPhase.LIFT)
+
+    @property
+    def finished(self) -> bool:
+        """Whether the grasp action has ended with a verdict."""
+        return self in (GraspPhase.SUCCEEDED, GraspPhase.FAILED)
+
+
+@dataclass(frozen=True, slots=True)
+class RobotState:
+    """One reading of the robot.
+
+    ``t`` is the robot's own clock (s; simulated time on the twin). Positions are
+    in the base frame: ``p_tcp`` (m, shape (3,)), ``quat_tcp`` (w, x, y, z, shape
+    (4,)); ``q`` (rad, shape (7,)) and ``dq`` (rad/s, shape (7,)) are the arm's
+    joints; ``gripper_opening`` is the distance between the finger pads (m).
+    """
+
+    t: float
+    p_tcp: FloatArray
+    quat_tcp: FloatArray
+    q: FloatArray
+    dq: FloatArray
+    gripper_opening: float
+    grasp_phase: GraspPhase
+    grasp_succeeded: bool | None
+
+
+class Robot(ABC):
+    """A robot the control loop can drive."""
+
+    #: Short name, as shown in health checks and recorded with each trial.
+    name: str
+    #: The rate (Hz) at which this driver wants velocity commands.
+    control_rate_hz: float
+
+    def __init__(self) -> None:
+        self._connected = False
+
+    @property
+    def connected(self) -> bool:
+        """Whether ``connect()`` has succeeded and ``disconnect()`` has not been called."""
+        return self._connected
+
+    def connect(self) -> None:
+        """Open the connection (idempotent)."""
+        if not self._connected:
+            self._connect()
+            self._connected = True
+
+    def disconnect(self) -> None:
+        """Stop the arm and close the connection (idempotent)."""
+        if self._connected:
+            try:
+                self._stop()
+            finally:
+                self._disconnect()
+                self._connected = False
+
+    def reset(self, task: str, goal: str) -> None:
+        """Set up ``task`` with the object at ``goal``'s placement and the arm at the start pose."""
+        self._require_connection("reset")
+        self._reset(task, goal)
+
+    def read_state(self) -> RobotState:
+        """The robot's current state."""
+        self._require_connection("read_state")
+        return self._read_state()
+
+    def command_velocity(self, v_ee_base: FloatArray, dt: float) -> FloatArray:
+        """Command TCP velocity ``v_ee_base`` (m/s, base frame) for the next ``dt`` seconds.
+
+        Returns the velocity actually sent after the driver's limits (shape (3,));
+        zero while a grasp action runs.
+        """
+        self._require_connection("command_velocity")
+        return self._command_velocity(v_ee_base, dt)
+
+    def start_grasp(self) -> bool:
+        """Start the grasp action; False when one is running or has already finished."""
+        self._require_connection("start_grasp")
+        return self._start_grasp()
+
+    def stop(self) -> None:
+        """Bring the arm to rest now (zero velocity)."""
+        self._require_connection("stop")
+        self._stop()
+
+    def _require_connection(self, call: str) -> None:
+        if not self._connected:
+            raise RobotNotConnectedError(
+                f"{self.name}: {call}() needs a connection; call connect() first"
+            )
+
+    @abstractmethod
+    def _connect(self) -> None: ...
+
+    @abstractmethod
+    def _disconnect(self) -> None: ...
+
+    @abstractmethod
+    def _reset(self, task: str, goal: str) -> None: ...
+
+    @abstractmethod
+    def _read_state(self) -> RobotState: ...
+
+    @abstractmethod
+    def _command_velocity(self, v_ee_base: FloatArray, dt: float) -> FloatArray: ...
+
+    @abstractmethod
+    def _start_grasp(self) -> bool: ...
+
+    @abstractmethod
+    def _stop(self) -> None: ...

@@ -1,0 +1,77 @@
+"""The MuJoCo twin as a ``Robot``: the default driver, needing no hardware.
+
+Physics advances only inside ``command_velocity``, by exactly the ``dt`` the
+loop asks for, so the same driver serves the real-time loop and the
+as-fast-as-possible one, and a run is reproducible step for step.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from backend.robots.base import FloatArray, GraspPhase, Robot, RobotState
+from sim.twin import GraspPhase as SimGraspPhase
+from sim.twin import Twin
+
+_PHASES = {phase: GraspPhase[phase.name] for phase in SimGraspPhase}
+
+
+class TwinRobot(Robot):
+    """The MuJoCo twin of the Gen3 with its 2F-85 (see ``sim.twin.Twin``)."""
+
+    name = "twin"
+
+    def __init__(self, *, control_rate_hz: float = 500.0, timestep_s: float = 0.002) -> None:
+        super().__init__()
+        steps = control_rate_hz * timestep_s
+        if not (control_rate_hz > 0 and abs(1.0 / steps - round(1.0 / steps)) < 1e-9):
+            raise ValueError(
+                f"control_rate_hz={control_rate_hz} must divide the physics rate "
+                f"{1.0 / timestep_s:g} Hz (500, 250, 100, ... with a 2 ms timestep)"
+            )
+        self.control_rate_hz = control_rate_hz
+        self.timestep_s = timestep_s
+        self._twin: Twin | None = None
+
+    @property
+    def twin(self) -> Twin:
+        """The simulation behind the driver (for the 3D view and for tests)."""
+        if self._twin is None:
+            raise RuntimeError("twin: not connected; call connect() first")
+        return self._twin
+
+    def _connect(self) -> None:
+        self._twin = Twin(timestep=self.timestep_s)
+
+    def _disconnect(self) -> None:
+        self._twin = None
+
+    def _reset(self, task: str, goal: str) -> None:
+        self.twin.reset(task, goal)
+
+    def _read_state(self) -> RobotState:
+        twin = self.twin
+        return RobotState(
+            t=twin.time,
+            p_tcp=twin.tcp_position(),
+            quat_tcp=twin.tcp_quaternion(),
+            q=twin.joint_positions(),
+            dq=twin.joint_velocities(),
+            gripper_opening=twin.gripper_opening(),
+            grasp_phase=_PHASES[twin.grasp_phase],
+            grasp_succeeded=twin.grasp_succeeded,
+        )
+
+    def _command_velocity(self, v_ee_base: FloatArray, dt: float) -> FloatArray:
+        return self.twin.step(v_ee_base, dt)
+
+    def _start_grasp(self) -> bool:
+        return self.twin.start_grasp()
+
+    def _stop(self) -> None:
+        # The twin moves only inside step(). Stopping aborts a running grasp action and
+        # steps with zero velocity; the twin's acceleration limit brings the joints to rest
+        # over a few tens of milliseconds of further zero steps (the loop keeps ticking).
+        if self._twin is not None:
+            self._twin.abort_grasp()
+            self._twin.step(np.zeros(3), self.timestep_s)

@@ -1,0 +1,18 @@
+"""Shared fixtures: one connected twin per test session (building the model is the slow part)."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import pytest
+
+from backend.robots.twin import TwinRobot
+
+
+@pytest.fixture(scope="session")
+def twin_robot() -> Iterator[TwinRobot]:
+    """A connected twin driver at 500 Hz; each test resets it to its own task."""
+    robot = TwinRobot(control_rate_hz=500.0)
+    robot.connect()
+    yield robot
+    robot.disconnect()
