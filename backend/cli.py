@@ -1,5 +1,7 @@
 """The ``soalab`` command.
 
+``soalab serve``      the study service: control loop, 3D views, panel, database
+``soalab export``     every table as CSV with its codebook
 ``soalab simulate``   one scripted trial on the MuJoCo twin, summarized
 ``soalab bench loop`` the 500 Hz real-time loop's timing
 ``soalab bench sim``  a scripted trial as fast as possible (real-time factor)
@@ -14,9 +16,11 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import signal
 import sys
 from collections.abc import Callable, Sequence
-from typing import Any
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from backend.bench import bench_loop, bench_sim, human_report
 from backend.control.loop import LoopConfig, RealTimeClock
@@ -25,6 +29,9 @@ from backend.inputs.scripted import DialPolicy, ParticipantProfile
 from backend.robots.twin import TwinRobot
 from sim.errors import SimError
 from sim.tasks import TASK_NAMES
+
+if TYPE_CHECKING:
+    from backend.config import Settings
 
 log = logging.getLogger("soalab")
 
@@ -94,6 +101,88 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+# The web stack (FastAPI, uvicorn, viser, SQLAlchemy) is imported only by the commands
+# that serve or read the database, so that `soalab simulate` and `soalab bench` start fast
+# and need none of it.
+
+
+def _settings(**flags: Any) -> Settings:
+    """Settings from the environment (SOALAB_*), overridden by the flags given."""
+    from pydantic import ValidationError  # noqa: PLC0415
+
+    from backend.config import Settings  # noqa: PLC0415
+
+    overrides = {k: v for k, v in flags.items() if v is not None}
+    try:
+        return Settings(**overrides)
+    except ValidationError as exc:
+        raise ValueError(f"invalid settings: {exc}") from exc
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    import uvicorn  # noqa: PLC0415
+
+    from backend.main import create_app  # noqa: PLC0415
+
+    settings = _settings(host=args.host, port=args.port, data_dir=args.data_dir, robot=args.robot)
+    print(
+        f"SoA Lab: experimenter panel on http://{settings.host}:{settings.port}/ "
+        f"(robot {settings.robot}, data in {settings.data_dir.resolve()})",
+        flush=True,
+    )
+    logging.getLogger("backend").setLevel(logging.INFO)  # a service logs its life cycle
+    # uvicorn shuts down gracefully on SIGTERM, then restores the handler it found and
+    # raises the signal again; this handler makes that last step a clean exit (status 0).
+    signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(0))
+    uvicorn.run(
+        create_app(settings),
+        host=settings.host,
+        port=settings.port,
+        ws_max_size=settings.ws_max_message_bytes,
+        log_level="info" if args.verbose else "warning",
+        timeout_graceful_shutdown=5,
+    )
+    return 0
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from backend.storage.store import DatabaseTrialStore  # noqa: PLC0415
+
+    settings = _settings(data_dir=args.data_dir)
+    store = DatabaseTrialStore.open(settings.resolved_database_url, writer=False)
+    try:
+        counts = store.export(args.out, progress=lambda msg: print(msg, flush=True))
+    finally:
+        store.close()
+    for name, rows in counts.items():
+        print(f"{args.out / name}: {rows} rows")
+    return 0
+
+
+def _cmd_bench_export(args: argparse.Namespace) -> int:
+    from backend.storage.bench import bench_export  # noqa: PLC0415
+
+    figures = bench_export(
+        args.rows,
+        db_path=args.db,
+        workers=args.workers,
+        repeat=args.repeat,
+        progress=lambda msg: print(msg, flush=True),
+    )
+    _emit(figures, "bench export", args.json)
+    return 0
+
+
+def _cmd_bench_writer(args: argparse.Namespace) -> int:
+    from backend.storage.bench import bench_writer  # noqa: PLC0415
+
+    figures = bench_writer(
+        args.seconds, args.rate, url=args.url, progress=lambda msg: print(msg, flush=True)
+    )
+    _emit(figures, "bench writer", args.json)
+    return 0
+
+
 def _unit_interval(text: str) -> float:
     value = float(text)
     if not 0.0 <= value <= 1.0:
@@ -114,6 +203,18 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--alpha", type=_unit_interval, default=None, help=alpha_help)
         p.add_argument("--json", action="store_true", help="last stdout line: one JSON object")
 
+    serve = sub.add_parser("serve", help="run the study service (twin + SQLite by default)")
+    serve.add_argument("--host", default=None, help="listen address (default 127.0.0.1)")
+    serve.add_argument("--port", type=int, default=None, help="panel port (default 8000)")
+    serve.add_argument("--data-dir", type=Path, default=None, help="default ./data")
+    serve.add_argument("--robot", choices=["twin"], default=None, help="robot driver")
+    serve.set_defaults(func=_cmd_serve)
+
+    export = sub.add_parser("export", help="write every table as CSV with its codebook")
+    export.add_argument("--out", type=Path, required=True, help="output folder")
+    export.add_argument("--data-dir", type=Path, default=None, help="default ./data")
+    export.set_defaults(func=_cmd_export)
+
     sim = sub.add_parser("simulate", help="one scripted trial on the twin")
     trial_args(sim, alpha_help="fixed alpha in [0, 1]; default: the participant's dial")
     sim.add_argument("--dial", action="store_true", help="the participant turns the dial")
@@ -131,6 +232,19 @@ def build_parser() -> argparse.ArgumentParser:
     bsim = bench.add_parser("sim", help="one scripted trial as fast as possible")
     trial_args(bsim, alpha_help="fixed alpha; default: the dial")
     bsim.set_defaults(func=_cmd_bench_sim)
+    bexp = bench.add_parser("export", help="CSV export against sqlite3's own .mode csv")
+    bexp.add_argument("--rows", type=_positive(int), default=10_000_000)
+    bexp.add_argument("--db", type=Path, default=None, help="reuse or keep this sample database")
+    bexp.add_argument("--workers", type=_positive(int), default=2)
+    bexp.add_argument("--repeat", type=_positive(int), default=1)
+    bexp.add_argument("--json", action="store_true", help="last stdout line: one JSON object")
+    bexp.set_defaults(func=_cmd_bench_export)
+    bwr = bench.add_parser("writer", help="the sample writer's sustained rate and commit lag")
+    bwr.add_argument("--seconds", type=_positive(float), default=5.0)
+    bwr.add_argument("--rate", type=_positive(float), default=500.0, help="sample rate, Hz")
+    bwr.add_argument("--url", default=None, help="database URL (default: a temp SQLite file)")
+    bwr.add_argument("--json", action="store_true", help="last stdout line: one JSON object")
+    bwr.set_defaults(func=_cmd_bench_writer)
     return parser
 
 

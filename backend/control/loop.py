@@ -243,6 +243,10 @@ class ControlLoop:
         self.config = replace(self.config, alpha_fixed=alpha_fixed, alpha_initial=alpha_initial)
         self._alpha = alpha_fixed if alpha_fixed is not None else alpha_initial
 
+    def restart_ticks(self) -> None:
+        """Number the next tick 0 (a trial's samples count from its first tick)."""
+        self._tick = 0
+
     def request_stop(self) -> None:
         """Ask ``run`` to return after the current tick (thread-safe)."""
         self._stop.set()

@@ -1,0 +1,183 @@
+"""The experimenter's HTTP API: health, live state, trials, scene, e-stop, export, mappings."""
+
+from __future__ import annotations
+
+import math
+import shutil
+import tempfile
+import zipfile
+from pathlib import Path
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Depends, HTTPException, Query, Request, status
+from fastapi.responses import FileResponse
+from starlette.background import BackgroundTask
+
+from backend.api.schemas import (
+    GamepadMapping,
+    Health,
+    SceneReset,
+    TrialCreate,
+    TrialStarted,
+    TrialStop,
+)
+from backend.control.service import ServiceError, TrialSpec
+from backend.runtime import Runtime
+from sim.tasks import EXPERIMENTAL_TASKS, TASK_NAMES, TRAINING_TASKS, goal_names
+
+
+def get_runtime(request: Request) -> Runtime:
+    """The running service (set up by the app's lifespan)."""
+    runtime: Runtime | None = getattr(request.app.state, "runtime", None)
+    if runtime is None:
+        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, "the service is starting")
+    return runtime
+
+
+RuntimeDep = Annotated[Runtime, Depends(get_runtime)]
+
+router = APIRouter(prefix="/api")
+
+
+def _conflict(exc: ServiceError) -> HTTPException:
+    return HTTPException(status.HTTP_409_CONFLICT, str(exc))
+
+
+@router.get("/health", response_model=Health)
+def health(rt: RuntimeDep) -> Health:
+    """Is the loop running, on which robot, and where is the 3D view."""
+    svc = rt.service
+    hz = svc.loop_hz
+    return Health(
+        status="ok" if svc.running else "degraded",
+        robot=svc.robot.name,
+        viser_port=rt.viser_port,
+        viser_experimenter_port=rt.viser_experimenter_port,
+        loop_hz=hz if math.isfinite(hz) else None,
+        loop_running=svc.running,
+        database=rt.database_label,
+    )
+
+
+@router.get("/state")
+def live_state(rt: RuntimeDep) -> dict[str, Any]:
+    """The live state the panel shows (also pushed over the WebSocket)."""
+    return rt.state()
+
+
+@router.get("/tasks")
+def tasks() -> dict[str, Any]:
+    """The tasks and their goal poses."""
+    return {
+        "tasks": [{"name": t, "goals": list(goal_names(t))} for t in TASK_NAMES],
+        "experimental": list(EXPERIMENTAL_TASKS),
+        "training": list(TRAINING_TASKS),
+    }
+
+
+@router.post("/trials", status_code=status.HTTP_201_CREATED, response_model=TrialStarted)
+def start_trial(body: TrialCreate, rt: RuntimeDep) -> TrialStarted:
+    """Reset the scene for the trial and start recording it."""
+    try:
+        spec = TrialSpec(body.task, body.goal, body.alpha_mode, body.alpha)
+    except ServiceError as exc:
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)) from exc
+    try:
+        return TrialStarted(id=rt.service.start_trial(spec))
+    except ServiceError as exc:
+        raise _conflict(exc) from exc
+
+
+@router.post("/trials/current/stop")
+def stop_trial(rt: RuntimeDep, body: TrialStop | None = None) -> dict[str, Any]:
+    """End the running trial (default status: aborted)."""
+    try:
+        trial_id = rt.service.stop_trial((body or TrialStop()).status)
+    except ServiceError as exc:
+        raise _conflict(exc) from exc
+    return {"id": trial_id, "status": (body or TrialStop()).status}
+
+
+@router.get("/trials")
+def list_trials(
+    rt: RuntimeDep, limit: Annotated[int, Query(ge=1, le=1000)] = 20
+) -> list[dict[str, Any]]:
+    """The most recent trials with their metrics, newest first."""
+    return rt.store.list_trials(limit)
+
+
+@router.get("/trials/{trial_id}")
+def get_trial(trial_id: int, rt: RuntimeDep) -> dict[str, Any]:
+    """One trial with its metrics."""
+    trial = rt.store.get_trial(trial_id)
+    if trial is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no trial {trial_id}")
+    return trial
+
+
+@router.post("/scene/reset")
+def reset_scene(body: SceneReset, rt: RuntimeDep) -> dict[str, str]:
+    """Put the object at the goal pose and the arm at the start pose."""
+    try:
+        TrialSpec(body.task, body.goal)
+    except ServiceError as exc:
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)) from exc
+    try:
+        rt.service.reset_scene(body.task, body.goal)
+    except ServiceError as exc:
+        raise _conflict(exc) from exc
+    return {"task": body.task, "goal": body.goal}
+
+
+@router.post("/estop")
+def estop(rt: RuntimeDep) -> dict[str, bool]:
+    """Emergency stop: zero command from the next tick; a running trial is aborted."""
+    rt.service.estop()
+    return {"estop": True}
+
+
+@router.post("/estop/release")
+def release_estop(rt: RuntimeDep) -> dict[str, bool]:
+    """Release the emergency stop."""
+    rt.service.release_estop()
+    return {"estop": False}
+
+
+@router.get("/export")
+def export(rt: RuntimeDep) -> FileResponse:
+    """Every table as CSV with its codebook, in one zip file.
+
+    The export is written to a temporary folder and zipped on disk, then sent
+    from the file, so memory stays flat whatever the size of the study.
+    """
+    tmp = Path(tempfile.mkdtemp(prefix="soalab-export-"))
+    try:
+        csv_dir = tmp / "csv"
+        csv_dir.mkdir()
+        rt.export(csv_dir)
+        archive = tmp / "soalab-export.zip"
+        with zipfile.ZipFile(archive, "w", zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
+            for path in sorted(csv_dir.iterdir()):
+                zf.write(path, path.name)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return FileResponse(
+        archive,
+        media_type="application/zip",
+        filename="soalab-export.zip",
+        background=BackgroundTask(shutil.rmtree, tmp, ignore_errors=True),
+    )
+
+
+@router.get("/gamepad-mappings")
+def gamepad_mappings(rt: RuntimeDep) -> list[GamepadMapping]:
+    """Every saved joystick mapping."""
+    return rt.mappings.all()
+
+
+@router.put("/gamepad-mappings")
+def save_gamepad_mapping(body: GamepadMapping, rt: RuntimeDep) -> GamepadMapping:
+    """Save the mapping of one joystick (by `gamepad.id` and OS)."""
+    rt.mappings.save(body)
+    return body

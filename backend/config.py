@@ -1,0 +1,76 @@
+"""One validated settings object for the whole service.
+
+Values come from environment variables prefixed ``SOALAB_`` (for example
+``SOALAB_DATABASE_URL``), then from command-line flags, which override them.
+Bad values are refused when the service starts, with the variable named,
+never in the middle of a session.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, field_validator, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+RobotName = Literal["twin"]
+
+
+class Settings(BaseSettings):
+    """Everything the service can be told; the defaults run the twin on SQLite."""
+
+    model_config = SettingsConfigDict(env_prefix="SOALAB_", extra="forbid", frozen=True)
+
+    host: str = Field("127.0.0.1", description="address the web service listens on")
+    port: int = Field(8000, ge=0, le=65535, description="web service port (0: any free port)")
+    data_dir: Path = Field(Path("data"), description="folder for the SQLite file and exports")
+    database_url: str | None = Field(
+        None,
+        description="SQLAlchemy URL; default sqlite:///<data_dir>/soalab.db "
+        "(PostgreSQL: postgresql+psycopg://user@host/db)",
+    )
+    robot: RobotName = Field("twin", description="robot driver")
+    control_rate_hz: float | None = Field(
+        None, gt=0, le=2000, description="control loop rate; default: the robot's own (twin 500)"
+    )
+    viser_port: int = Field(8080, ge=0, le=65535, description="participant display (viser)")
+    viser_experimenter_port: int = Field(
+        8081, ge=0, le=65535, description="experimenter 3D view with overlays (viser)"
+    )
+    view_rate_hz: float = Field(30.0, ge=1, le=60, description="3D view update rate")
+    input_timeout_s: float = Field(
+        0.1, gt=0, le=1.0, description="input older than this stops the arm"
+    )
+    v_max: float = Field(0.1, gt=0, le=0.25, description="TCP speed limit (m/s)")
+    commit_interval_s: float = Field(
+        0.05, gt=0, le=0.1, description="writer commits at least this often"
+    )
+    ws_max_message_bytes: int = Field(4096, ge=256, le=1 << 20)
+
+    @field_validator("database_url")
+    @classmethod
+    def _url_has_a_scheme(cls, url: str | None) -> str | None:
+        if url is not None and "://" not in url:
+            raise ValueError(
+                f"not a database URL: {url!r} (expected e.g. sqlite:///data/soalab.db or "
+                "postgresql+psycopg://user@127.0.0.1:5432/db)"
+            )
+        return url
+
+    @model_validator(mode="after")
+    def _ports_differ(self) -> Settings:
+        ports = [p for p in (self.port, self.viser_port, self.viser_experimenter_port) if p]
+        if len(set(ports)) != len(ports):
+            raise ValueError(
+                f"port ({self.port}), viser_port ({self.viser_port}) and "
+                f"viser_experimenter_port ({self.viser_experimenter_port}) must differ"
+            )
+        return self
+
+    @property
+    def resolved_database_url(self) -> str:
+        """The database URL in force (the SQLite file in ``data_dir`` by default)."""
+        if self.database_url:
+            return self.database_url
+        return f"sqlite:///{(self.data_dir / 'soalab.db').resolve()}"

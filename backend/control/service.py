@@ -1,0 +1,498 @@
+"""The running teleoperation service: the control loop on its own thread, and trials around it.
+
+The loop ticks for as long as the service runs, so the 3D view stays live and
+the arm is held; between trials its input is gated off (the arm holds still
+and nothing is recorded). Requests from other threads (the API, the view)
+never touch the robot directly: they are queued as intents and applied by the
+control thread at the start of its next tick. Storage work (creating and
+closing trial rows) happens on the caller's thread or on a supervisor thread,
+never on the control thread, which only enqueues samples and events.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import queue
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import Future
+from dataclasses import dataclass
+from typing import Any, Literal, Protocol
+
+import numpy as np
+
+from backend.control.loop import Clock, ControlLoop, LoopConfig, RealTimeClock
+from backend.control.sample import Sample
+from backend.inputs.hub import InputHub
+from backend.inputs.state import InputSource, InputState
+from backend.robots.base import Robot
+from backend.storage.recorder import NullRecorder, Recorder
+from sim.tasks import TASK_NAMES, goal_names, goal_position
+
+log = logging.getLogger(__name__)
+
+AlphaMode = Literal["fixed", "dial"]
+TrialStatus = Literal["ok", "aborted", "interrupted"]
+
+
+class ServiceError(RuntimeError):
+    """A request the service cannot carry out now; the message says why and what to do."""
+
+
+class TrialStore(Protocol):
+    """What the service needs from storage."""
+
+    def create_trial(self, spec: TrialSpec, *, robot: str, rate_hz: float, settings: dict) -> int:
+        """Insert a running trial and commit it; return its id."""
+        ...
+
+    def recorder_for(self, trial_id: int) -> Recorder:
+        """A non-blocking recorder that writes ``trial_id``'s samples."""
+        ...
+
+    def add_event(
+        self, kind: str, *, trial_id: int | None, t: float | None, detail: dict[str, Any]
+    ) -> None:
+        """Record an event (must not block: the control thread calls it)."""
+        ...
+
+    def finish_trial(self, trial_id: int, status: str, grasp_success: bool | None) -> None:
+        """Wait for the trial's samples to be committed, then close it with its metrics."""
+        ...
+
+
+@dataclass(frozen=True)
+class TrialSpec:
+    """What the experimenter asks for: object, goal pose, and how alpha is set."""
+
+    task: str
+    goal: str
+    alpha_mode: AlphaMode = "dial"
+    #: The fixed alpha, or where the dial starts.
+    alpha: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.task not in TASK_NAMES:
+            raise ServiceError(f"unknown task {self.task!r}; known: {', '.join(TASK_NAMES)}")
+        if self.goal not in goal_names(self.task):
+            raise ServiceError(
+                f"task {self.task!r} has no goal {self.goal!r}; "
+                f"known: {', '.join(goal_names(self.task))}"
+            )
+        if self.alpha_mode not in ("fixed", "dial"):
+            raise ServiceError(f"alpha_mode must be 'fixed' or 'dial', got {self.alpha_mode!r}")
+        if not (isinstance(self.alpha, (int, float)) and 0.0 <= self.alpha <= 1.0):
+            raise ServiceError(f"alpha must be in [0, 1], got {self.alpha!r}")
+
+
+class _GatedInput:
+    """Passes the hub's input through only while a trial runs (otherwise: no input, arm holds)."""
+
+    def __init__(self, source: InputSource) -> None:
+        self.source = source
+        self.open = False
+
+    def read(self, now: float) -> InputState | None:
+        return self.source.read(now) if self.open else None
+
+
+class _SwitchRecorder:
+    """Forwards to the current trial's recorder; drops samples between trials."""
+
+    def __init__(self) -> None:
+        self.target: Recorder = NullRecorder()
+
+    def append(self, sample: Sample) -> None:
+        self.target.append(sample)
+
+
+@dataclass
+class _RunningTrial:
+    trial_id: int
+    spec: TrialSpec
+    started_t: float
+    theta_sum: float = 0.0
+    theta_n: int = 0
+
+
+class ControlService:
+    """Owns the robot, the loop thread, the input hub and the trial in progress."""
+
+    def __init__(
+        self,
+        robot: Robot,
+        store: TrialStore,
+        *,
+        config: LoopConfig | None = None,
+        clock: Clock | None = None,
+        settings_snapshot: dict[str, Any] | None = None,
+    ) -> None:
+        self.robot = robot
+        self.store = store
+        self.clock: Clock = clock or RealTimeClock()
+        self.settings_snapshot = settings_snapshot or {}
+        self.hub = InputHub(self.clock.now, on_lease_change=self._lease_changed)
+        self._gate = _GatedInput(self.hub)
+        self._recorder = _SwitchRecorder()
+        self._intents: queue.SimpleQueue[tuple[Callable[[], Any], Future[Any]]] = (
+            queue.SimpleQueue()
+        )
+        self._finishing: queue.SimpleQueue[tuple[int, str, bool | None] | None] = (
+            queue.SimpleQueue()
+        )
+        self._trial: _RunningTrial | None = None
+        self._task, self._goal = "cylinder", "far"
+        self._prev: Sample | None = None
+        self._tick_times: list[float] = []
+        self.loop_hz = math.nan
+        self._thread: threading.Thread | None = None
+        self._supervisor: threading.Thread | None = None
+        self._loop_error: BaseException | None = None
+        self._tick_listeners: list[Callable[[Sample], None]] = []
+        self.loop = ControlLoop(
+            robot,
+            self._gate,
+            self._recorder,
+            goal_position(self._task, self._goal),
+            config=config or LoopConfig(rate_hz=robot.control_rate_hz),
+            clock=self.clock,
+            on_tick=self._on_tick,
+        )
+
+    # --- life cycle ---------------------------------------------------------------
+
+    def start(self) -> None:
+        """Connect the robot, set up the default scene and start the loop thread."""
+        self.robot.connect()
+        self.robot.reset(self._task, self._goal)
+        self._supervisor = threading.Thread(
+            target=self._supervise, name="soalab-trials", daemon=True
+        )
+        self._supervisor.start()
+        self._thread = threading.Thread(target=self._run_loop, name="soalab-control", daemon=True)
+        self._thread.start()
+
+    def shutdown(self, timeout_s: float = 10.0) -> None:
+        """End a running trial as interrupted, stop the loop and the arm, close storage work."""
+        if self._thread is not None and self._thread.is_alive():
+            with contextlib.suppress(ServiceError):  # no trial was running
+                self.submit(self._end_trial_intent("interrupted")).result(timeout_s)
+            self.loop.request_stop()
+            self._thread.join(timeout_s)
+        elif self._trial is not None:
+            self._end_trial_now("interrupted")
+        if self._supervisor is not None:
+            self._finishing.put(None)
+            self._supervisor.join(timeout_s)
+        self.robot.disconnect()
+
+    def add_tick_listener(self, listener: Callable[[Sample], None]) -> None:
+        """Call ``listener(sample)`` on the control thread after every tick.
+
+        Listeners must be cheap and must not block or raise (the 3D view copies
+        poses into shared memory here); one that raises is logged and removed.
+        Add listeners before ``start``.
+        """
+        self._tick_listeners.append(listener)
+
+    @property
+    def current_trial_id(self) -> int | None:
+        """The running trial's id, if any."""
+        trial = self._trial
+        return None if trial is None else trial.trial_id
+
+    @property
+    def running(self) -> bool:
+        """Whether the loop thread is alive."""
+        return self._thread is not None and self._thread.is_alive()
+
+    def _run_loop(self) -> None:
+        try:
+            self.loop.run(before_tick=self._apply_intents)
+        except BaseException as exc:  # the loop died: say so loudly, keep the data
+            self._loop_error = exc
+            log.exception("control loop stopped by an error; the arm was stopped")
+            if self._trial is not None:
+                self._end_trial_now("interrupted")
+            raise
+
+    # --- intents (any thread) --------------------------------------------------------
+
+    def submit(self, intent: Callable[[], Any]) -> Future[Any]:
+        """Run ``intent`` on the control thread before its next tick; its result in a Future."""
+        future: Future[Any] = Future()
+        if not self.running:
+            future.set_exception(ServiceError("the control loop is not running"))
+            return future
+        self._intents.put((intent, future))
+        return future
+
+    def _apply_intents(self, t: float) -> None:
+        while True:
+            try:
+                intent, future = self._intents.get_nowait()
+            except queue.Empty:
+                return
+            if not future.set_running_or_notify_cancel():
+                continue
+            try:
+                future.set_result(intent())
+            except Exception as exc:
+                future.set_exception(exc)
+
+    def start_trial(self, spec: TrialSpec, timeout_s: float = 5.0) -> int:
+        """Create the trial's row, reset the scene for it and start recording; returns its id."""
+        if self._trial is not None:
+            raise ServiceError(
+                f"trial {self._trial.trial_id} is still running; stop it before starting another"
+            )
+        if self.loop.halted:
+            raise ServiceError("the emergency stop is engaged; release it first")
+        trial_id = self.store.create_trial(
+            spec,
+            robot=self.robot.name,
+            rate_hz=self.loop.config.rate_hz,
+            settings=self.settings_snapshot,
+        )
+
+        def begin() -> int:
+            if self._trial is not None:
+                raise ServiceError(f"trial {self._trial.trial_id} is still running")
+            self._setup_scene(spec.task, spec.goal)
+            fixed = spec.alpha if spec.alpha_mode == "fixed" else None
+            self.loop.set_alpha_mode(fixed, spec.alpha)
+            self._recorder.target = self.store.recorder_for(trial_id)
+            self.loop.restart_ticks()
+            self._trial = _RunningTrial(trial_id, spec, self.clock.now())
+            self._prev = None
+            self._gate.open = True
+            self.store.add_event(
+                "trial_start",
+                trial_id=trial_id,
+                t=self.clock.now(),
+                detail={
+                    "task": spec.task,
+                    "goal": spec.goal,
+                    "alpha_mode": spec.alpha_mode,
+                    "alpha": spec.alpha,
+                },
+            )
+            return trial_id
+
+        try:
+            return int(self.submit(begin).result(timeout_s))
+        except Exception:
+            self.store.finish_trial(trial_id, "aborted", None)
+            raise
+
+    def stop_trial(self, status: TrialStatus = "aborted", timeout_s: float = 5.0) -> int:
+        """End the running trial with ``status``; returns its id."""
+        return int(self.submit(self._end_trial_intent(status)).result(timeout_s))
+
+    def reset_scene(self, task: str, goal: str, timeout_s: float = 5.0) -> None:
+        """Put the task's object at ``goal`` and the arm at the start pose (between trials)."""
+        TrialSpec(task, goal)  # validates the names
+
+        def reset() -> None:
+            if self._trial is not None:
+                raise ServiceError("cannot reset the scene while a trial runs; stop it first")
+            self._setup_scene(task, goal)
+
+        self.submit(reset).result(timeout_s)
+
+    def estop(self, timeout_s: float = 2.0) -> None:
+        """Engage the emergency stop: zero command from the next tick on; the trial is aborted."""
+        self.loop.halted = True  # effective at the next tick even if the queue is busy
+
+        def engage() -> None:
+            self.store.add_event(
+                "estop", trial_id=self._trial_id(), t=self.clock.now(), detail={"engaged": True}
+            )
+            if self._trial is not None:
+                self._end_trial_now("aborted")
+
+        self.submit(engage).result(timeout_s)
+
+    def release_estop(self, timeout_s: float = 2.0) -> None:
+        """Release the emergency stop (the arm stays still until a trial starts)."""
+
+        def release() -> None:
+            self.loop.halted = False
+            self.store.add_event(
+                "estop", trial_id=None, t=self.clock.now(), detail={"engaged": False}
+            )
+
+        self.submit(release).result(timeout_s)
+
+    # --- on the control thread ---------------------------------------------------------
+
+    def _trial_id(self) -> int | None:
+        return None if self._trial is None else self._trial.trial_id
+
+    def _setup_scene(self, task: str, goal: str) -> None:
+        self.robot.reset(task, goal)
+        self._task, self._goal = task, goal
+        self.loop.p_goal = goal_position(task, goal)
+
+    def _end_trial_intent(self, status: TrialStatus) -> Callable[[], int]:
+        def end() -> int:
+            if self._trial is None:
+                raise ServiceError("no trial is running")
+            return self._end_trial_now(status)
+
+        return end
+
+    def _end_trial_now(self, status: str, grasp_success: bool | None = None) -> int:
+        trial = self._trial
+        assert trial is not None
+        self._gate.open = False
+        self._recorder.target = NullRecorder()
+        self._trial = None
+        self.store.add_event(
+            "trial_end",
+            trial_id=trial.trial_id,
+            t=self.clock.now(),
+            detail={"status": status, "grasp_success": grasp_success},
+        )
+        self._finishing.put((trial.trial_id, status, grasp_success))
+        return trial.trial_id
+
+    def _on_tick(self, s: Sample) -> None:
+        for listener in self._tick_listeners:
+            try:
+                listener(s)
+            except Exception:
+                log.exception("tick listener %r failed; removed", listener)
+                self._tick_listeners.remove(listener)
+        times = self._tick_times
+        times.append(s.t)
+        if len(times) >= 250:
+            span = times[-1] - times[0]
+            self.loop_hz = (len(times) - 1) / span if span > 0 else math.nan
+            times.clear()
+        trial = self._trial
+        if trial is None:
+            self._prev = s
+            return
+        if s.theta_d == s.theta_d:  # not NaN
+            trial.theta_sum += s.theta_d
+            trial.theta_n += 1
+        prev = self._prev
+        self._prev = s
+        tid = trial.trial_id
+        add = self.store.add_event
+        if prev is not None:
+            if s.alpha != prev.alpha:
+                add("alpha_change", trial_id=tid, t=s.t, detail={"from": prev.alpha, "to": s.alpha})
+            if s.grasp_button != prev.grasp_button:
+                add(
+                    "button",
+                    trial_id=tid,
+                    t=s.t,
+                    detail={"button": "grasp", "pressed": s.grasp_button},
+                )
+            if s.stale_input != prev.stale_input:
+                add(
+                    "stale_input",
+                    trial_id=tid,
+                    t=s.t,
+                    detail={"stale": s.stale_input, "input_age_s": _finite(s.input_age)},
+                )
+            if s.grasp_phase != prev.grasp_phase:
+                kind = "grasp_result" if s.grasp_phase in ("succeeded", "failed") else "grasp_phase"
+                add(kind, trial_id=tid, t=s.t, detail={"phase": s.grasp_phase})
+        if s.grasp_phase in ("succeeded", "failed"):
+            self._end_trial_now("ok", s.grasp_phase == "succeeded")
+
+    def _lease_changed(self, old: str | None, new: str | None, reason: str) -> None:
+        self.store.add_event(
+            "lease_change",
+            trial_id=self._trial_id(),
+            t=self.clock.now(),
+            detail={"from": old, "to": new, "reason": reason},
+        )
+
+    # --- the supervisor thread (storage work off the control thread) -------------------
+
+    def _supervise(self) -> None:
+        while True:
+            item = self._finishing.get()
+            if item is None:
+                return
+            trial_id, status, grasp_success = item
+            try:
+                self.store.finish_trial(trial_id, status, grasp_success)
+                log.info("trial %d closed: %s", trial_id, status)
+            except Exception:
+                log.exception(
+                    "could not close trial %d; it stays 'running' and will be "
+                    "marked interrupted at the next start",
+                    trial_id,
+                )
+
+    # --- what the panel shows ------------------------------------------------------------
+
+    def snapshot(self) -> dict[str, Any]:
+        """The live state for the experimenter panel (JSON-ready)."""
+        s = self.loop.latest
+        trial = self._trial
+        out: dict[str, Any] = {
+            "state": "estop" if self.loop.halted else ("running" if trial else "idle"),
+            "loop_running": self.running,
+            "loop_hz": _finite(self.loop_hz),
+            "task": self._task,
+            "goal": self._goal,
+            "trial": None
+            if trial is None
+            else {
+                "id": trial.trial_id,
+                "task": trial.spec.task,
+                "goal": trial.spec.goal,
+                "alpha_mode": trial.spec.alpha_mode,
+                "elapsed_s": self.clock.now() - trial.started_t,
+                "theta_d_mean_rad": trial.theta_sum / trial.theta_n if trial.theta_n else None,
+            },
+            "driver": self.hub.driver,
+            "estop": self.loop.halted,
+            "alpha": self.loop.alpha,
+        }
+        if s is not None:
+            out.update(
+                t=s.t,
+                alpha=s.alpha,
+                p_tcp=np.round(s.p_tcp, 5).tolist(),
+                p_goal=np.round(self.loop.p_goal, 5).tolist(),
+                a_user=np.round(s.a_user, 5).tolist(),
+                a_robot=np.round(s.a_robot, 5).tolist(),
+                a_out=np.round(s.a_out, 5).tolist(),
+                theta_d_rad=_finite(s.theta_d),
+                input_age_s=_finite(s.input_age),
+                stale_input=s.stale_input,
+                speed_limited=s.speed_limited,
+                workspace_limited=s.workspace_limited,
+                goal_limited=s.goal_limited,
+                grasp_phase=s.grasp_phase,
+                gripper_opening_m=s.gripper_opening,
+                goal_distance_m=float(np.linalg.norm(self.loop.p_goal - s.p_tcp)),
+                at_goal=bool(
+                    np.linalg.norm(self.loop.p_goal - s.p_tcp) <= self.loop.config.goal_tol
+                ),
+            )
+        return out
+
+
+def _finite(x: float) -> float | None:
+    return x if math.isfinite(x) else None
+
+
+def wait_until(predicate: Callable[[], bool], timeout_s: float, poll_s: float = 0.01) -> bool:
+    """Poll ``predicate`` until it is true or ``timeout_s`` passes; return its last value."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(poll_s)
+    return predicate()

@@ -1,0 +1,107 @@
+"""The composition root: builds and starts every part of the running service, and stops it.
+
+Order matters and is the same every time: data folder, database (migrated to
+head, trials left running by a crash marked interrupted), writer thread,
+robot and control loop, 3D views. Stopping runs it backwards: the running
+trial is closed as interrupted, the arm stopped, buffers flushed.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+from backend.config import Settings
+from backend.control.loop import LoopConfig
+from backend.control.service import ControlService
+from backend.inputs.mappings import GamepadMappings
+from backend.robots.base import Robot
+from backend.robots.twin import TwinRobot
+from backend.storage.store import DatabaseTrialStore
+from backend.view.service import ViewService
+
+log = logging.getLogger(__name__)
+
+#: Robot drivers by the name `Settings.robot` takes.
+ROBOTS: dict[str, type[Robot]] = {"twin": TwinRobot}
+
+
+def make_robot(settings: Settings) -> Robot:
+    """The configured robot driver, at the configured control rate (or its own)."""
+    cls = ROBOTS[settings.robot]
+    if settings.control_rate_hz is not None:
+        return cls(control_rate_hz=settings.control_rate_hz)  # type: ignore[call-arg]
+    return cls()
+
+
+class Runtime:
+    """Everything the service runs, wired together (one per process)."""
+
+    def __init__(self, settings: Settings) -> None:
+        self.settings = settings
+        settings.data_dir.mkdir(parents=True, exist_ok=True)
+        self.store = DatabaseTrialStore.open(
+            settings.resolved_database_url, commit_interval_s=settings.commit_interval_s
+        )
+        self.database_label = self.store.label
+        self.mappings = GamepadMappings(settings.data_dir / "gamepad_mappings.json")
+        robot = make_robot(settings)
+        config = LoopConfig(
+            rate_hz=robot.control_rate_hz,
+            v_max=settings.v_max,
+            input_timeout_s=settings.input_timeout_s,
+        )
+        self.service = ControlService(
+            robot,
+            self.store,
+            config=config,
+            settings_snapshot=settings.model_dump(mode="json"),
+        )
+        self.view: ViewService | None = None
+        self.viser_port: int | None = None
+        self.viser_experimenter_port: int | None = None
+
+    def start(self) -> Runtime:
+        """Start the control loop and the 3D views."""
+        self.service.start()
+        self.view = ViewService.start(self.service, self.settings)
+        self.viser_port = self.view.participant_port
+        self.viser_experimenter_port = self.view.experimenter_port
+        log.info(
+            "SoA Lab running: robot %s at %.0f Hz, participant display on port %s, "
+            "experimenter view on port %s, database %s",
+            self.service.robot.name,
+            self.service.loop.config.rate_hz,
+            self.viser_port,
+            self.viser_experimenter_port,
+            self.database_label,
+        )
+        return self
+
+    def stop(self) -> None:
+        """Close the running trial as interrupted, stop the arm, flush and close storage."""
+        try:
+            if self.view is not None:
+                self.view.stop()
+        finally:
+            try:
+                self.service.shutdown()
+            finally:
+                lost = not self.store.close()
+                log.log(
+                    logging.ERROR if lost else logging.INFO,
+                    "SoA Lab stopped%s",
+                    ": some samples could not be stored (see above)" if lost else "",
+                )
+
+    def state(self) -> dict[str, Any]:
+        """The live state for the panel."""
+        out = self.service.snapshot()
+        if self.view is not None:
+            out["view"] = self.view.stats()
+        return out
+
+    def export(self, out_dir: Path) -> dict[str, int]:
+        """Write every table as CSV with its codebook into ``out_dir``; row counts per file."""
+        return self.store.export(out_dir)

@@ -1,0 +1,495 @@
+"""Benchmarks of the storage layer: CSV export against the sqlite3 CLI, and the writer's rate.
+
+Each returns a plain dict of figures; nothing here asserts on time (absolute
+timings on a shared machine are noise). The comparison that matters is the
+ratio measured in the same run on the same file: our export against
+``sqlite3 -csv -header db "select * from samples"``.
+
+``make_sample_db`` builds a realistic samples table fast: one 30 s trial at
+500 Hz (15 000 ticks of smooth motion, noise, NaN theta_d, no-input ticks,
+full-precision doubles) is generated with numpy and inserted, then copied
+inside SQLite (``INSERT ... SELECT``, doubling) until the table has the rows
+asked for; each copy is a new trial id, so the values repeat across trials.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import resource
+import shutil
+import sqlite3
+import subprocess
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from sqlalchemy import delete
+
+from backend.control.sample import Sample
+from backend.storage.db import make_engine, upgrade
+from backend.storage.export import export_study
+from backend.storage.models import SAMPLE_COLUMNS, Trial
+from backend.storage.repository import Repository
+from backend.storage.writer import InsertMethod, SampleWriter
+
+log = logging.getLogger(__name__)
+
+Progress = Callable[[str], None]
+
+#: Ticks in the generated base trial (30 s at 500 Hz).
+TICKS_PER_TRIAL = 15_000
+_PHASES = np.array(["idle", "approach", "close", "lift", "succeeded", "failed"], dtype=object)
+
+
+def _say(progress: Progress | None, msg: str) -> None:
+    log.info("%s", msg)
+    if progress is not None:
+        progress(msg)
+
+
+def _percentiles(values: list[float], *qs: float) -> dict[str, float]:
+    arr = np.asarray(values, dtype=float)
+    return {f"p{q:g}": float(np.percentile(arr, q)) if arr.size else math.nan for q in qs}
+
+
+def _base_trial_columns(m: int, seed: int) -> dict[str, np.ndarray]:
+    """``m`` ticks of one plausible trial, one array per samples column."""
+    rng = np.random.default_rng(seed)
+    k = np.arange(m)
+    t = k * 0.002
+    cols: dict[str, np.ndarray] = {"tick": k, "t": t}
+    cols["alpha"] = np.clip(0.5 + 0.3 * np.sin(t / 3) + 0.01 * rng.standard_normal(m), 0, 1)
+    for i, c in enumerate(("joy_x", "joy_y", "joy_twist")):
+        cols[c] = np.clip(np.sin(t * (0.7 + i * 0.3)) + 0.05 * rng.standard_normal(m), -1, 1)
+    cols["grasp_button"] = (k % 5000) > 4900
+    cols["input_age"] = np.where(k < 10, np.inf, rng.uniform(0, 0.02, m))
+    for v in ("a_user", "a_robot", "a_out", "v_sent"):
+        for j, ax in enumerate("xyz"):
+            cols[f"{v}_{ax}"] = 0.1 * np.sin(t * (0.5 + j * 0.2) + len(v)) + 1e-3 * (
+                rng.standard_normal(m)
+            )
+    cols["theta_d"] = np.where(rng.uniform(size=m) < 0.1, np.nan, rng.uniform(0, math.pi, m))
+    for j, ax in enumerate("xyz"):
+        cols[f"p_tcp_{ax}"] = (
+            0.4 + 0.1 * np.cos(t * (0.3 + j * 0.1)) + 1e-5 * rng.standard_normal(m)
+        )
+    quat = rng.standard_normal((m, 4))
+    quat /= np.linalg.norm(quat, axis=1, keepdims=True)
+    for j, ax in enumerate("wxyz"):
+        cols[f"quat_tcp_{ax}"] = quat[:, j]
+    for j in range(1, 8):
+        cols[f"q{j}"] = np.sin(t * 0.2 * j) + 1e-4 * rng.standard_normal(m)
+        cols[f"dq{j}"] = 0.2 * j * np.cos(t * 0.2 * j) + 1e-3 * rng.standard_normal(m)
+    cols["gripper_opening"] = 0.085 - 1e-6 * k
+    cols["grasp_phase"] = _PHASES[(k // 2500) % len(_PHASES)]
+    for c in ("stale_input", "speed_limited", "workspace_limited", "goal_limited", "estop"):
+        cols[c] = rng.uniform(size=m) < 0.05
+    return cols
+
+
+def make_sample_db(
+    path: str | os.PathLike[str],
+    rows: int,
+    *,
+    seed: int = 0,
+    progress: Progress | None = None,
+) -> float:
+    """Create (replacing) an SQLite database at ``path`` with ``rows`` samples; seconds taken."""
+    t0 = time.perf_counter()
+    path = os.fspath(path)
+    for suffix in ("", "-wal", "-shm"):
+        Path(path + suffix).unlink(missing_ok=True)
+    upgrade(f"sqlite:///{path}")
+    con = sqlite3.connect(path)
+    try:
+        con.execute("PRAGMA journal_mode=WAL")
+        con.execute("PRAGMA synchronous=OFF")
+        n_trials = max(1, -(-rows // TICKS_PER_TRIAL))
+        con.executemany(
+            "INSERT INTO trials (id, task, goal, alpha_mode, alpha_initial, control_rate_hz, "
+            "robot, settings, started_at, status) VALUES (?, 'cylinder', 'far', 'dial', 0.5, "
+            "500.0, 'twin', '{}', '2026-01-01 10:00:00.000000', 'ok')",
+            [(i + 1,) for i in range(n_trials)],
+        )
+        m = min(rows, TICKS_PER_TRIAL)
+        cols = _base_trial_columns(m, seed)
+        cols["trial_id"] = np.ones(m, dtype=np.int64)
+        lists = []
+        for name in SAMPLE_COLUMNS:
+            a = cols[name]
+            if a.dtype == np.float64:
+                lists.append([x if math.isfinite(x) else None for x in a.tolist()])
+            else:
+                lists.append(a.tolist())
+        marks = ", ".join("?" * len(SAMPLE_COLUMNS))
+        con.executemany(
+            f"INSERT INTO samples ({', '.join(SAMPLE_COLUMNS)}) VALUES ({marks})",
+            list(zip(*lists, strict=True)),
+        )
+        con.commit()
+        have = m
+        rest = ", ".join(SAMPLE_COLUMNS[1:])
+        while have < rows:
+            take = min(have, rows - have)
+            offset = have // TICKS_PER_TRIAL  # whole trials so far
+            con.execute(
+                f"INSERT INTO samples (trial_id, {rest}) SELECT trial_id + {offset}, {rest} "
+                f"FROM samples ORDER BY rowid LIMIT {take}"
+            )
+            con.commit()
+            have += take
+            _say(progress, f"generated {have:,} / {rows:,} samples")
+        con.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+    finally:
+        con.close()
+    return time.perf_counter() - t0
+
+
+class _RssSampler:
+    """Peak resident set size of this process while running (Linux /proc; else getrusage)."""
+
+    def __init__(self, period_s: float = 0.01) -> None:
+        self.period_s = period_s
+        self.page = os.sysconf("SC_PAGE_SIZE")
+        self.start_bytes = self._rss()
+        self.peak_bytes = self.start_bytes
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _rss(self) -> int:
+        try:
+            with open("/proc/self/statm") as f:
+                return int(f.read().split()[1]) * self.page
+        except OSError:  # pragma: no cover - not Linux
+            return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.period_s):
+            self.peak_bytes = max(self.peak_bytes, self._rss())
+
+    def __enter__(self) -> _RssSampler:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.peak_bytes = max(self.peak_bytes, self._rss())
+
+
+def _drop_file(path: Path) -> None:
+    path.unlink(missing_ok=True)
+
+
+def bench_export(
+    rows: int = 10_000_000,
+    *,
+    workdir: str | os.PathLike[str] | None = None,
+    db_path: str | os.PathLike[str] | None = None,
+    workers: int = 2,
+    block_rows: int = 16_384,
+    cli: str = "sqlite3",
+    repeat: int = 1,
+    keep: bool = False,
+    progress: Progress | None = None,
+) -> dict[str, Any]:
+    """Export ``rows`` samples with our exporter and with the sqlite3 CLI; figures.
+
+    Builds the database in ``workdir`` (default: a new temporary folder),
+    unless ``db_path`` names one already built by ``make_sample_db`` (then
+    ``rows`` is read from it). Each of ``repeat`` rounds runs the CLI, then our
+    ``export_study``, writing to the same folder and deleting the output after;
+    the best time of each is compared. ``ratio`` = cli_s / ours_s (> 1: ours is
+    faster). ``peak_rss_mb`` is our process's peak resident memory during our
+    export, ``rss_growth_mb`` its growth over the start of the export.
+    """
+    if shutil.which(cli) is None:
+        raise FileNotFoundError(f"the sqlite3 CLI {cli!r} is not on PATH")
+    made_dir = workdir is None
+    base = Path(tempfile.mkdtemp(prefix="soalab-bench-") if workdir is None else workdir)
+    base.mkdir(parents=True, exist_ok=True)
+    figures: dict[str, Any] = {}
+    try:
+        if db_path is None:
+            db = base / "bench.db"
+            _say(progress, f"generating {rows:,} samples in {db} ...")
+            figures["generate_s"] = make_sample_db(db, rows, progress=progress)
+        else:
+            db = Path(db_path)
+            figures["generate_s"] = None
+        with sqlite3.connect(db) as con:
+            rows = int(con.execute("SELECT count(*) FROM samples").fetchone()[0])
+        figures["rows"] = rows
+        figures["db_mb"] = db.stat().st_size / 1e6
+        with open(db, "rb") as f:  # warm the page cache, so neither side pays for the first read
+            while f.read(1 << 24):
+                pass
+        cli_version = subprocess.run(
+            [cli, "--version"], capture_output=True, text=True, check=True
+        ).stdout.split()[0]
+        # Load the export's libraries now, so the RSS growth measured is the export's buffers.
+        import adbc_driver_sqlite.dbapi  # noqa: F401, PLC0415
+        import pyarrow.csv  # type: ignore[import-untyped]  # noqa: F401, PLC0415
+
+        cli_times: list[float] = []
+        our_times: list[float] = []
+        peak = growth = 0.0
+        out_dir = base / "export"
+        cli_out = base / "cli.csv"
+        engine = make_engine(f"sqlite:///{db}")
+        try:
+            for i in range(repeat):
+                _say(progress, f"round {i + 1}/{repeat}: sqlite3 CLI ...")
+                t0 = time.perf_counter()
+                with open(cli_out, "wb") as f:
+                    subprocess.run(
+                        [cli, "-csv", "-header", str(db), "select * from samples"],
+                        stdout=f,
+                        check=True,
+                    )
+                cli_times.append(time.perf_counter() - t0)
+                figures["cli_out_mb"] = cli_out.stat().st_size / 1e6
+                _drop_file(cli_out)
+                _say(progress, f"  sqlite3 CLI: {cli_times[-1]:.2f} s; ours ...")
+                with _RssSampler() as rss:
+                    t0 = time.perf_counter()
+                    result = export_study(
+                        engine, out_dir, workers=workers, block_rows=block_rows, progress=progress
+                    )
+                    our_times.append(time.perf_counter() - t0)
+                peak = max(peak, rss.peak_bytes / 1e6)
+                growth = max(growth, (rss.peak_bytes - rss.start_bytes) / 1e6)
+                if result.rows["samples.csv"] != rows:
+                    raise RuntimeError(
+                        f"exported {result.rows['samples.csv']} samples of {rows}"
+                    )  # pragma: no cover
+                figures["out_mb"] = (out_dir / "samples.csv").stat().st_size / 1e6
+                shutil.rmtree(out_dir)
+                _say(progress, f"  ours: {our_times[-1]:.2f} s")
+        finally:
+            engine.dispose()
+        ours = min(our_times)
+        cli_s = min(cli_times)
+        figures.update(
+            {
+                "cli": f"{cli} {cli_version}",
+                "cli_s": cli_s,
+                "ours_s": ours,
+                "ratio": cli_s / ours,
+                "rows_per_s": rows / ours,
+                "out_mb_per_s": figures["out_mb"] / ours,
+                "peak_rss_mb": peak,
+                "rss_growth_mb": growth,
+                "workers": workers,
+                "block_rows": block_rows,
+                "cli_runs_s": cli_times,
+                "our_runs_s": our_times,
+            }
+        )
+        return figures
+    finally:
+        if not keep:
+            if made_dir:
+                shutil.rmtree(base, ignore_errors=True)
+            elif db_path is None:
+                for suffix in ("", "-wal", "-shm"):
+                    Path(str(base / "bench.db") + suffix).unlink(missing_ok=True)
+
+
+# -- writer ------------------------------------------------------------------------------
+
+
+class _SampleFactory:
+    """Realistic samples, built fast: a pool of arrays reused, tick and time fresh each call."""
+
+    def __init__(self, seed: int = 0, pool: int = 256) -> None:
+        rng = np.random.default_rng(seed)
+        self.pool = [
+            {
+                name: rng.standard_normal(n)
+                for name, n in (
+                    ("a_user", 3),
+                    ("a_robot", 3),
+                    ("a_out", 3),
+                    ("v_sent", 3),
+                    ("p_tcp", 3),
+                    ("quat_tcp", 4),
+                    ("q", 7),
+                    ("dq", 7),
+                )
+            }
+            for _ in range(pool)
+        ]
+        self.theta = rng.uniform(0, math.pi, pool).tolist()
+
+    def __call__(self, tick: int, period_s: float) -> Sample:
+        k = tick % len(self.pool)
+        a = self.pool[k]
+        return Sample(
+            tick=tick,
+            t=tick * period_s,
+            alpha=0.5,
+            joy_x=0.25,
+            joy_y=-0.5,
+            joy_twist=0.0,
+            grasp_button=False,
+            input_age=0.004,
+            a_user=a["a_user"],
+            a_robot=a["a_robot"],
+            a_out=a["a_out"],
+            v_sent=a["v_sent"],
+            theta_d=math.nan if k % 10 == 0 else self.theta[k],
+            p_tcp=a["p_tcp"],
+            quat_tcp=a["quat_tcp"],
+            q=a["q"],
+            dq=a["dq"],
+            gripper_opening=0.085,
+            grasp_phase="idle",
+            stale_input=False,
+            speed_limited=k % 7 == 0,
+            workspace_limited=False,
+            goal_limited=False,
+        )
+
+
+def bench_writer(
+    seconds: float = 5.0,
+    rate_hz: float = 500.0,
+    *,
+    url: str | None = None,
+    interval_s: float = 0.02,
+    insert_method: InsertMethod = "auto",
+    events_every: int = 100,
+    progress: Progress | None = None,
+) -> dict[str, Any]:
+    """The writer at the control rate, then flat out; figures.
+
+    Phase 1, ``seconds`` s in real time: one sample every 1/``rate_hz`` s
+    (and an event every ``events_every`` samples), as the control loop does;
+    reports the time ``append`` took (µs; each call timed, so the timer's own
+    floor is included; and 2000 appends back to back, ns each) and the
+    commit-lag bound of the batches (ms). Phase 2, ``seconds`` s: samples
+    enqueued as fast as a thread can make them (at most 5 000 waiting);
+    reports the sustained committed rate (samples/s) and that rate as a
+    multiple of ``rate_hz``. The database is a temporary SQLite file unless
+    ``url`` is given (its trial rows are deleted after).
+    """
+    tmp = None
+    if url is None:
+        tmp = tempfile.mkdtemp(prefix="soalab-bench-writer-")
+        url = f"sqlite:///{tmp}/writer.db"
+    engine = make_engine(url)
+    figures: dict[str, Any] = {"database": engine.dialect.name, "rate_hz": rate_hz}
+    trial_ids: list[int] = []
+    try:
+        upgrade(engine)
+        repo = Repository(engine)
+        make = _SampleFactory()
+        period = 1.0 / rate_hz
+
+        def new_trial() -> int:
+            tid = repo.create_trial(
+                task="bench",
+                goal="none",
+                alpha_mode="fixed",
+                alpha_initial=0.5,
+                control_rate_hz=rate_hz,
+                robot="bench",
+            )
+            trial_ids.append(tid)
+            return tid
+
+        # Phase 1: real time.
+        _say(progress, f"writer at {rate_hz:g} Hz for {seconds:g} s ...")
+        writer = SampleWriter(engine, interval_s=interval_s, insert_method=insert_method)
+        figures["insert_method"] = writer.insert_method
+        tid = new_trial()
+        rec = writer.recorder_for(tid)
+        append_ns: list[int] = []
+        n = round(seconds * rate_hz)
+        t_start = time.perf_counter()
+        for i in range(n):
+            deadline = t_start + i * period
+            delay = deadline - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            s = make(i, period)
+            a0 = time.perf_counter_ns()
+            rec.append(s)
+            append_ns.append(time.perf_counter_ns() - a0)
+            if events_every and i % events_every == 0:
+                writer.add_event("alpha_change", {"to": 0.5}, trial_id=tid, t=s.t)
+        # The same appends back to back: the cost of one append without the timer's floor.
+        burst = [make(n + i, period) for i in range(2000)]
+        a0 = time.perf_counter_ns()
+        for s in burst:
+            rec.append(s)
+        burst_ns = (time.perf_counter_ns() - a0) / len(burst)
+        writer.close(timeout=30.0)
+        stats = writer.stats()
+        lags = writer.commit_lags_ms()
+        figures["realtime"] = {
+            "append_ns_back_to_back": burst_ns,
+            "samples": stats.committed_samples,
+            "events": stats.committed_events,
+            "batches": stats.batches,
+            "failed_attempts": stats.failed_attempts,
+            "append_us": {
+                k: v / 1e3 for k, v in _percentiles([float(x) for x in append_ns], 50, 99).items()
+            }
+            | {"max": max(append_ns) / 1e3},
+            "commit_lag_ms": _percentiles(lags, 50, 99) | {"max": stats.max_commit_lag_ms},
+        }
+
+        # Phase 2: flat out.
+        _say(progress, f"writer flat out for {seconds:g} s ...")
+        writer = SampleWriter(engine, interval_s=interval_s, insert_method=insert_method)
+        tid = new_trial()
+        rec = writer.recorder_for(tid)
+        stop = threading.Event()
+
+        def produce() -> None:
+            i = 0
+            while not stop.is_set():
+                if i - writer._committed_samples > 5_000:
+                    time.sleep(0.001)
+                    continue
+                rec.append(make(i, period))
+                i += 1
+
+        producer = threading.Thread(target=produce, daemon=True)
+        t0 = time.perf_counter()
+        producer.start()
+        time.sleep(seconds)
+        stop.set()
+        producer.join()
+        writer.close(timeout=60.0)
+        elapsed = time.perf_counter() - t0
+        stats = writer.stats()
+        rate = stats.committed_samples / elapsed
+        lags = writer.commit_lags_ms()
+        figures["flat_out"] = {
+            "samples": stats.committed_samples,
+            "seconds": elapsed,
+            "samples_per_s": rate,
+            "x_rate_hz": rate / rate_hz,
+            "batches": stats.batches,
+            "commit_lag_ms": _percentiles(lags, 50, 99) | {"max": stats.max_commit_lag_ms},
+        }
+        _say(progress, f"  {rate:,.0f} samples/s committed = {rate / rate_hz:.0f}x {rate_hz:g} Hz")
+        return figures
+    finally:
+        try:
+            if trial_ids:
+                with engine.begin() as conn:
+                    conn.execute(delete(Trial).where(Trial.id.in_(trial_ids)))
+        finally:
+            engine.dispose()
+            if tmp is not None:
+                shutil.rmtree(tmp, ignore_errors=True)

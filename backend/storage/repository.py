@@ -1,0 +1,327 @@
+"""Trials and events: create, finish (with the trial's metrics), list, recover after a crash.
+
+Every method commits before it returns. ``Repository`` returns detached
+``Trial`` objects, readable after their session closed.
+
+Metrics (``finish_trial``, ``compute_metrics``) are computed from the trial's
+*committed* samples: when the samples come through a ``SampleWriter``, call
+``writer.flush()`` first. They are a streaming pass over the samples in tick
+order (``chunk_rows`` at a time), so memory does not grow with the trial:
+
+- ``samples_count``: number of samples.
+- ``duration_s``: loop time from the first to the last sample (s).
+- ``path_length_m``: sum over consecutive samples of |Δp_tcp| (m); a step with
+  a NULL (non-finite) coordinate is skipped.
+- ``alpha_mean``, ``alpha_std``: mean and population standard deviation
+  (ddof = 0) of alpha over the samples, NULL alpha skipped.
+- ``alpha_changes``: number of samples whose alpha differs from the previous
+  sample's.
+- ``theta_d_mean_rad``: mean disagreement angle (rad) over the samples where
+  it is defined (NULL, i.e. NaN, skipped); NULL when it never is.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import logging
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from sqlalchemy import Engine, insert, select, update
+from sqlalchemy.orm import Session
+
+from backend.storage.models import ALPHA_MODES, TRIAL_STATUSES, Event, SampleRow, Trial
+
+log = logging.getLogger(__name__)
+
+#: Statuses a finished trial may get.
+FINAL_STATUSES = tuple(s for s in TRIAL_STATUSES if s != "running")
+
+
+class TrialNotFoundError(LookupError):
+    """No trial has that id."""
+
+
+@dataclass(frozen=True)
+class TrialMetrics:
+    """What ``compute_metrics`` found in a trial's samples (units as in ``trials``)."""
+
+    samples_count: int
+    duration_s: float | None
+    path_length_m: float | None
+    alpha_mean: float | None
+    alpha_std: float | None
+    alpha_changes: int
+    theta_d_mean_rad: float | None
+
+    def as_columns(self) -> dict[str, Any]:
+        """The metrics as ``trials`` column values."""
+        return {
+            "samples_count": self.samples_count,
+            "duration_s": self.duration_s,
+            "path_length_m": self.path_length_m,
+            "alpha_mean": self.alpha_mean,
+            "alpha_std": self.alpha_std,
+            "alpha_changes": self.alpha_changes,
+            "theta_d_mean_rad": self.theta_d_mean_rad,
+        }
+
+
+def _utcnow() -> dt.datetime:
+    return dt.datetime.now(dt.UTC)
+
+
+def _aware(at: dt.datetime | None) -> dt.datetime:
+    """``at`` (now when None), refused when naive: a naive time of day is ambiguous."""
+    if at is None:
+        return _utcnow()
+    if at.tzinfo is None or at.utcoffset() is None:
+        raise ValueError(f"naive datetime {at!r}: give an aware one (UTC)")
+    return at
+
+
+def _f(x: float) -> float | None:
+    return x if math.isfinite(x) else None
+
+
+class Repository:
+    """Trial and event storage on ``engine``; each method is one committed transaction."""
+
+    def __init__(self, engine: Engine, *, chunk_rows: int = 20_000) -> None:
+        self.engine = engine
+        self.chunk_rows = chunk_rows
+
+    # -- trials ------------------------------------------------------------------------
+
+    def create_trial(
+        self,
+        *,
+        task: str,
+        goal: str,
+        alpha_mode: str,
+        alpha_initial: float,
+        control_rate_hz: float,
+        robot: str,
+        settings: Mapping[str, Any] | None = None,
+        session_id: int | None = None,
+        phase: str | None = None,
+        step: str | None = None,
+        started_at: dt.datetime | None = None,
+    ) -> int:
+        """Insert a running trial and commit; return its id.
+
+        ``alpha_mode`` is ``'fixed'`` or ``'dial'``; ``alpha_initial`` in
+        [0, 1]; ``control_rate_hz`` in Hz; ``settings`` is the JSON of every
+        setting in force; ``started_at`` (UTC) defaults to now.
+        """
+        if alpha_mode not in ALPHA_MODES:
+            raise ValueError(f"alpha_mode must be one of {ALPHA_MODES}, got {alpha_mode!r}")
+        if not 0.0 <= alpha_initial <= 1.0:
+            raise ValueError(f"alpha_initial must be in [0, 1], got {alpha_initial}")
+        if not control_rate_hz > 0:
+            raise ValueError(f"control_rate_hz must be > 0, got {control_rate_hz}")
+        values = {
+            "task": task,
+            "goal": goal,
+            "alpha_mode": alpha_mode,
+            "alpha_initial": float(alpha_initial),
+            "control_rate_hz": float(control_rate_hz),
+            "robot": robot,
+            "settings": dict(settings or {}),
+            "session_id": session_id,
+            "phase": phase,
+            "step": step,
+            "started_at": _aware(started_at),
+            "status": "running",
+        }
+        with self.engine.begin() as conn:
+            trial_id = conn.execute(insert(Trial).values(**values).returning(Trial.id)).scalar_one()
+        log.info("trial %d started: %s/%s, alpha %s", trial_id, task, goal, alpha_mode)
+        return int(trial_id)
+
+    def finish_trial(
+        self,
+        trial_id: int,
+        status: str,
+        grasp_success: bool | None = None,
+        *,
+        ended_at: dt.datetime | None = None,
+    ) -> Trial:
+        """Set the outcome and the metrics of trial ``trial_id`` from its committed samples.
+
+        ``status`` is ``'ok'``, ``'aborted'`` or ``'interrupted'``; ``ended_at``
+        (UTC) defaults to now. Finishing a finished trial again recomputes it.
+        """
+        if status not in FINAL_STATUSES:
+            raise ValueError(f"status must be one of {FINAL_STATUSES}, got {status!r}")
+        if self.get_trial(trial_id) is None:
+            raise TrialNotFoundError(f"no trial {trial_id}")
+        metrics = self.compute_metrics(trial_id)
+        with self.engine.begin() as conn:
+            conn.execute(
+                update(Trial)
+                .where(Trial.id == trial_id)
+                .values(
+                    status=status,
+                    grasp_success=grasp_success,
+                    ended_at=_aware(ended_at),
+                    **metrics.as_columns(),
+                )
+            )
+        log.info("trial %d finished: %s, %d samples", trial_id, status, metrics.samples_count)
+        trial = self.get_trial(trial_id)
+        assert trial is not None
+        return trial
+
+    def get_trial(self, trial_id: int) -> Trial | None:
+        """The trial with id ``trial_id``, or None."""
+        with Session(self.engine, expire_on_commit=False) as session:
+            return session.get(Trial, trial_id)
+
+    def list_trials(self, limit: int = 100, offset: int = 0) -> list[Trial]:
+        """The newest ``limit`` trials (by id, newest first), skipping ``offset``."""
+        with Session(self.engine, expire_on_commit=False) as session:
+            stmt = select(Trial).order_by(Trial.id.desc()).limit(limit).offset(offset)
+            return list(session.scalars(stmt))
+
+    def mark_running_as_interrupted(self) -> list[int]:
+        """At start-up after a crash: every trial still 'running' becomes 'interrupted'.
+
+        Each gets its metrics from the samples that were committed before the
+        crash; ``ended_at`` stays NULL (the moment of the crash is unknown) and
+        ``grasp_success`` NULL. Returns the ids of the trials changed.
+        """
+        with self.engine.connect() as conn:
+            ids = [
+                int(i)
+                for i in conn.scalars(
+                    select(Trial.id).where(Trial.status == "running").order_by(Trial.id)
+                )
+            ]
+        for trial_id in ids:
+            metrics = self.compute_metrics(trial_id)
+            with self.engine.begin() as conn:
+                conn.execute(
+                    update(Trial)
+                    .where(Trial.id == trial_id, Trial.status == "running")
+                    .values(status="interrupted", **metrics.as_columns())
+                )
+            log.warning(
+                "trial %d was still running (crash?): marked interrupted, %d samples kept",
+                trial_id,
+                metrics.samples_count,
+            )
+        return ids
+
+    def compute_metrics(self, trial_id: int) -> TrialMetrics:
+        """The metrics of trial ``trial_id`` from its committed samples (see the module doc)."""
+        s = SampleRow
+        stmt = (
+            select(s.t, s.alpha, s.theta_d, s.p_tcp_x, s.p_tcp_y, s.p_tcp_z)
+            .where(s.trial_id == trial_id)
+            .order_by(s.tick)
+        )
+        count = 0
+        t_first = t_last = math.nan
+        path = 0.0
+        alpha_n = 0
+        alpha_mean = math.nan
+        alpha_m2 = 0.0  # sum of squared deviations from the mean (Chan et al.'s combination)
+        changes = 0
+        theta_sum = 0.0
+        theta_n = 0
+        prev_p: np.ndarray | None = None
+        prev_alpha = math.nan
+        first_alpha_seen = False
+        with self.engine.connect() as conn:
+            result = conn.execution_options(stream_results=True, yield_per=self.chunk_rows).execute(
+                stmt
+            )
+            for chunk in result.partitions():
+                a = np.array(chunk, dtype=float)  # None -> nan
+                n = a.shape[0]
+                if n == 0:
+                    continue
+                t, alpha, theta, p = a[:, 0], a[:, 1], a[:, 2], a[:, 3:6]
+                if count == 0:
+                    t_first = float(t[0])
+                t_last = float(t[-1])
+                count += n
+                # Path: steps between consecutive samples, the previous chunk's last included.
+                pp = p if prev_p is None else np.vstack((prev_p, p))
+                steps = np.linalg.norm(np.diff(pp, axis=0), axis=1)
+                path += float(np.nansum(steps))
+                prev_p = p[-1:]
+                # Alpha changes: compare with the previous sample (the first sample has none).
+                al = alpha if not first_alpha_seen else np.concatenate(([prev_alpha], alpha))
+                prev = al[:-1]
+                cur = al[1:]
+                both_nan = np.isnan(prev) & np.isnan(cur)
+                changes += int(np.count_nonzero((prev != cur) & ~both_nan))
+                first_alpha_seen = True
+                prev_alpha = float(alpha[-1])
+                good = alpha[~np.isnan(alpha)]
+                if good.size:
+                    nb = int(good.size)
+                    mb = float(good.mean())
+                    m2b = float(np.dot(good - mb, good - mb))
+                    if alpha_n == 0:
+                        alpha_mean, alpha_m2 = mb, m2b
+                    else:
+                        delta = mb - alpha_mean
+                        tot = alpha_n + nb
+                        alpha_mean += delta * nb / tot
+                        alpha_m2 += m2b + delta * delta * alpha_n * nb / tot
+                    alpha_n += nb
+                ok_t = ~np.isnan(theta)
+                theta_n += int(ok_t.sum())
+                theta_sum += float(theta[ok_t].sum())
+        alpha_std = math.sqrt(alpha_m2 / alpha_n) if alpha_n else math.nan
+        return TrialMetrics(
+            samples_count=count,
+            duration_s=_f(t_last - t_first) if count else None,
+            path_length_m=path if count else None,
+            alpha_mean=_f(alpha_mean),
+            alpha_std=_f(alpha_std),
+            alpha_changes=changes,
+            theta_d_mean_rad=_f(theta_sum / theta_n) if theta_n else None,
+        )
+
+    # -- events ------------------------------------------------------------------------
+
+    def add_event(
+        self,
+        kind: str,
+        detail: Mapping[str, Any] | None = None,
+        *,
+        trial_id: int | None = None,
+        t: float | None = None,
+        at: dt.datetime | None = None,
+    ) -> int:
+        """Insert one event now and commit; return its id.
+
+        ``at`` (UTC) defaults to now; ``t`` is the loop time (s) or None. For
+        events that must be ordered with a trial's samples, use
+        ``SampleWriter.add_event`` instead.
+        """
+        values = {
+            "trial_id": trial_id,
+            "at": _aware(at),
+            "t": t if t is None or math.isfinite(t) else None,
+            "kind": kind,
+            "detail": dict(detail or {}),
+        }
+        with self.engine.begin() as conn:
+            event_id = conn.execute(insert(Event).values(**values).returning(Event.id)).scalar_one()
+        return int(event_id)
+
+    def list_events(self, trial_id: int | None = None, limit: int = 1000) -> list[Event]:
+        """Events in id order: of trial ``trial_id``, or all when None; at most ``limit``."""
+        stmt = select(Event).order_by(Event.id).limit(limit)
+        if trial_id is not None:
+            stmt = stmt.where(Event.trial_id == trial_id)
+        with Session(self.engine, expire_on_commit=False) as session:
+            return list(session.scalars(stmt))

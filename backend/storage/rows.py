@@ -1,0 +1,97 @@
+"""Flattening a ``Sample`` into a ``samples`` row, and back.
+
+``sample_row`` is what the writer thread runs for every sample; it is kept
+lean (a ``tolist`` per vector, one finiteness check on a sum)
+because it bounds how many samples per second one writer can store.
+Non-finite floats become None (NULL); see ``backend.storage.models``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from backend.control.sample import Sample
+from backend.storage.models import SAMPLE_COLUMNS
+
+#: Index of every float column in a row tuple (for the slow path that maps non-finite to None).
+_FLOAT_COLUMNS = frozenset(
+    i
+    for i, name in enumerate(SAMPLE_COLUMNS)
+    if name
+    not in (
+        "trial_id",
+        "tick",
+        "grasp_button",
+        "grasp_phase",
+        "stale_input",
+        "speed_limited",
+        "workspace_limited",
+        "goal_limited",
+        "estop",
+    )
+)
+
+
+_N_COLUMNS = len(SAMPLE_COLUMNS)
+#: The four velocity vectors (12 floats) and the arm's state (p, quat, q, dq, gripper: 22 floats).
+_VEC = slice(SAMPLE_COLUMNS.index("a_user_x"), SAMPLE_COLUMNS.index("v_sent_z") + 1)
+_BODY = slice(SAMPLE_COLUMNS.index("p_tcp_x"), SAMPLE_COLUMNS.index("gripper_opening") + 1)
+assert _VEC.stop == SAMPLE_COLUMNS.index("theta_d")
+
+
+def _finite_or_none(x: float) -> float | None:
+    return x if math.isfinite(x) else None
+
+
+def sample_row(trial_id: int, s: Sample) -> tuple[Any, ...]:
+    """The ``samples`` row of ``s`` in ``SAMPLE_COLUMNS`` order (NaN and ±inf as None).
+
+    ``theta_d`` NaN (undefined angle) and ``input_age`` inf (no input) are the
+    expected non-finite values; any other non-finite float also becomes None.
+    """
+    t = float(s.t)
+    alpha = float(s.alpha)
+    jx, jy, jt = float(s.joy_x), float(s.joy_y), float(s.joy_twist)
+    theta = float(s.theta_d)
+    age = float(s.input_age)
+    row = (
+        trial_id,
+        int(s.tick),
+        t,
+        alpha,
+        jx,
+        jy,
+        jt,
+        bool(s.grasp_button),
+        age if math.isfinite(age) else None,
+        *s.a_user.tolist(),
+        *s.a_robot.tolist(),
+        *s.a_out.tolist(),
+        *s.v_sent.tolist(),
+        theta if math.isfinite(theta) else None,
+        *s.p_tcp.tolist(),
+        *s.quat_tcp.tolist(),
+        *s.q.tolist(),
+        *s.dq.tolist(),
+        float(s.gripper_opening),
+        str(s.grasp_phase),
+        bool(s.stale_input),
+        bool(s.speed_limited),
+        bool(s.workspace_limited),
+        bool(s.goal_limited),
+        bool(s.estop),
+    )
+    if len(row) != _N_COLUMNS:
+        raise ValueError(
+            f"sample {s.tick} has wrongly shaped vectors: {len(row)} values for "
+            f"{_N_COLUMNS} columns"
+        )
+    # One sum tells whether any value is NaN or infinite (a false alarm from an
+    # overflowing sum only costs the slow path, which is exact).
+    if math.isfinite(t + alpha + jx + jy + jt + sum(row[_VEC]) + sum(row[_BODY])):
+        return row
+    return tuple(
+        _finite_or_none(v) if i in _FLOAT_COLUMNS and v is not None else v
+        for i, v in enumerate(row)
+    )

@@ -1,0 +1,165 @@
+// Reads the joystick (Gamepad API) and the keyboard, and sends the participant's input
+// over the input WebSocket at the page's frame rate. Shared by the experimenter panel
+// and the bare driving page.
+//
+// Facts this relies on: Chromium only updates gamepads when navigator.getGamepads() is
+// polled; a pad appears only after its first button press or move; a hidden tab gets no
+// gamepad data and its timers are throttled to about once a second, so input stops, goes
+// stale on the server after 100 ms, and the arm stops. The page says so when hidden.
+// Input is polled and sent on a 60 Hz timer rather than on animation frames: the 3D view
+// in the same page can make frames slow, and a slow frame must not starve the input.
+"use strict";
+
+const SoaInput = (() => {
+  const DEFAULT_MAPPING = {
+    // Logitech Extreme 3D Pro in Chromium on Linux: 0 = x, 1 = y, 2 = twist, 3 = throttle.
+    x_axis: 0, y_axis: 1, twist_axis: 2, dial_axis: 3, grasp_button: 0,
+    invert_x: false, invert_y: true, invert_twist: false, invert_dial: true,
+  };
+  const KEY_AXES = {
+    ArrowUp: ["y", 1], w: ["y", 1], ArrowDown: ["y", -1], s: ["y", -1],
+    ArrowLeft: ["x", -1], a: ["x", -1], ArrowRight: ["x", 1], d: ["x", 1],
+    q: ["twist", 1], e: ["twist", -1],
+  };
+  const ALPHA_STEP = 0.05;
+  const SEND_PERIOD_MS = 1000 / 60;
+
+  function detectOs() {
+    const p = (navigator.userAgentData && navigator.userAgentData.platform) || navigator.platform || "";
+    if (/win/i.test(p)) return "windows";
+    if (/mac/i.test(p)) return "macos";
+    return "linux";
+  }
+
+  const clamp = (v, lo, hi) => Math.min(hi, Math.max(lo, v));
+
+  class Driver {
+    constructor({ wsUrl, name, onState, onLease, onStatus, onError }) {
+      this.wsUrl = wsUrl;
+      this.name = name || "page";
+      this.onState = onState || (() => {});
+      this.onLease = onLease || (() => {});
+      this.onStatus = onStatus || (() => {});
+      this.onError = onError || (() => {});
+      this.held = new Set();
+      this.alpha = 0.5;
+      this.mappings = {};
+      this.os = detectOs();
+      this.isDriver = false;
+      this.last = null;
+      this.ws = null;
+      this.sent = 0;
+      this._frame = this._frame.bind(this);
+    }
+
+    start() {
+      this._connect();
+      window.addEventListener("keydown", (ev) => this._key(ev, true));
+      window.addEventListener("keyup", (ev) => this._key(ev, false));
+      window.addEventListener("blur", () => this.held.clear());
+      window.addEventListener("gamepadconnected", () => this.onStatus(this.status()));
+      window.addEventListener("gamepaddisconnected", () => this.onStatus(this.status()));
+      document.addEventListener("visibilitychange", () => this.onStatus(this.status()));
+      setInterval(this._frame, SEND_PERIOD_MS);
+    }
+
+    setMappings(list) {
+      this.mappings = {};
+      for (const m of list) this.mappings[m.gamepad_id + "|" + m.os] = m;
+    }
+
+    mappingFor(pad) {
+      return this.mappings[pad.id + "|" + this.os] || { ...DEFAULT_MAPPING, gamepad_id: pad.id, os: this.os };
+    }
+
+    gamepad() {
+      const pads = navigator.getGamepads ? Array.from(navigator.getGamepads()).filter(Boolean) : [];
+      return pads.length ? pads[0] : null;
+    }
+
+    status() {
+      const pad = this.gamepad();
+      return {
+        visible: document.visibilityState === "visible",
+        gamepad: pad ? pad.id : null,
+        connected: !!(this.ws && this.ws.readyState === WebSocket.OPEN),
+        driver: this.isDriver,
+        os: this.os,
+      };
+    }
+
+    claim(force) { this._send({ type: "claim", force: !!force }); }
+    release() { this._send({ type: "release" }); }
+
+    _connect() {
+      const url = this.wsUrl + (this.wsUrl.includes("?") ? "&" : "?") + "name=" + encodeURIComponent(this.name);
+      const ws = new WebSocket(url);
+      this.ws = ws;
+      ws.onmessage = (ev) => {
+        const msg = JSON.parse(ev.data);
+        if (msg.type === "state") this.onState(msg);
+        else if (msg.type === "lease") { this.isDriver = msg.driver; this.onLease(msg); this.onStatus(this.status()); }
+        else if (msg.type === "error") this.onError(msg.error);
+      };
+      ws.onopen = () => this.onStatus(this.status());
+      ws.onclose = () => {
+        this.isDriver = false;
+        this.onStatus(this.status());
+        setTimeout(() => this._connect(), 1000);
+      };
+    }
+
+    _send(obj) {
+      if (this.ws && this.ws.readyState === WebSocket.OPEN) this.ws.send(JSON.stringify(obj));
+    }
+
+    _key(ev, down) {
+      if (ev.target && ["INPUT", "SELECT", "TEXTAREA"].includes(ev.target.tagName)) return;
+      const key = ev.key.length === 1 ? ev.key.toLowerCase() : ev.key;
+      if (down && key === "]") this.alpha = clamp(Math.round((this.alpha + ALPHA_STEP) * 1e6) / 1e6, 0, 1);
+      else if (down && key === "[") this.alpha = clamp(Math.round((this.alpha - ALPHA_STEP) * 1e6) / 1e6, 0, 1);
+      else if (key in KEY_AXES || key === " ") {
+        if (down) this.held.add(key); else this.held.delete(key);
+        ev.preventDefault();
+      }
+    }
+
+    // The input this frame: keyboard and joystick add up (each axis clamped to [-1, 1]).
+    read() {
+      const out = { x: 0, y: 0, twist: 0, grasp: this.held.has(" "), alpha: this.alpha };
+      for (const key of this.held) {
+        if (key in KEY_AXES) { const [axis, v] = KEY_AXES[key]; out[axis] += v; }
+      }
+      const pad = this.gamepad();
+      let raw = null;
+      if (pad) {
+        const m = this.mappingFor(pad);
+        const ax = (i, inv) => (i === null || i === undefined || i >= pad.axes.length) ? 0 : (inv ? -1 : 1) * (pad.axes[i] || 0);
+        out.x += ax(m.x_axis, m.invert_x);
+        out.y += ax(m.y_axis, m.invert_y);
+        out.twist += ax(m.twist_axis, m.invert_twist);
+        const b = pad.buttons[m.grasp_button];
+        out.grasp = out.grasp || !!(b && b.pressed);
+        if (m.dial_axis !== null && m.dial_axis !== undefined && m.dial_axis < pad.axes.length) {
+          out.alpha = clamp((ax(m.dial_axis, m.invert_dial) + 1) / 2, 0, 1);
+          this.alpha = out.alpha;
+        }
+        raw = { id: pad.id, axes: Array.from(pad.axes), buttons: pad.buttons.map((bb) => bb.pressed) };
+      }
+      for (const k of ["x", "y", "twist"]) out[k] = clamp(Number.isFinite(out[k]) ? out[k] : 0, -1, 1);
+      out.alpha = clamp(Number.isFinite(out.alpha) ? out.alpha : 0.5, 0, 1);
+      return { input: out, raw };
+    }
+
+    _frame() {
+      const { input, raw } = this.read();
+      this.last = { input, raw };
+      if (this.isDriver && document.visibilityState === "visible") {
+        this._send({ type: "input", ...input });
+        this.sent += 1;
+      }
+    }
+  }
+
+  return { Driver, DEFAULT_MAPPING, detectOs };
+})();

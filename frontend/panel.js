@@ -1,0 +1,214 @@
+// The experimenter panel: trial controls, live state, joystick mapping, recent trials.
+"use strict";
+
+(() => {
+  const $ = (id) => document.getElementById(id);
+  const fmt = (v, d = 3) => (v === null || v === undefined || Number.isNaN(v) ? "–" : Number(v).toFixed(d));
+  const deg = (rad) => (rad === null || rad === undefined ? "–" : (rad * 180 / Math.PI).toFixed(1));
+  let tasks = [];
+
+  async function api(method, path, body) {
+    const res = await fetch(path, {
+      method,
+      headers: body ? { "Content-Type": "application/json" } : {},
+      body: body ? JSON.stringify(body) : undefined,
+    });
+    const text = await res.text();
+    const data = text ? JSON.parse(text) : null;
+    if (!res.ok) {
+      const detail = data && data.detail;
+      throw new Error(typeof detail === "string" ? detail : JSON.stringify(detail || res.statusText));
+    }
+    return data;
+  }
+
+  function say(text, ok = false) {
+    const el = $("message");
+    el.textContent = text;
+    el.className = "message" + (ok ? " ok" : "");
+  }
+
+  async function guarded(fn) {
+    try { await fn(); } catch (err) { say(err.message); }
+  }
+
+  // --- trial controls -----------------------------------------------------------------
+  function fillGoals() {
+    const task = tasks.find((t) => t.name === $("task").value);
+    $("goal").innerHTML = "";
+    for (const g of task ? task.goals : []) $("goal").add(new Option(g, g));
+  }
+
+  function selectedSpec() {
+    const mode = document.querySelector("input[name=alpha-mode]:checked").value;
+    return { task: $("task").value, goal: $("goal").value, alpha_mode: mode, alpha: Number($("alpha").value) };
+  }
+
+  $("task").addEventListener("change", fillGoals);
+  $("start").addEventListener("click", () => guarded(async () => {
+    const res = await api("POST", "/api/trials", selectedSpec());
+    say(`trial ${res.id} started`, true);
+  }));
+  $("stop-ok").addEventListener("click", () => guarded(async () => {
+    const res = await api("POST", "/api/trials/current/stop", { status: "ok" });
+    say(`trial ${res.id} stopped (ok)`, true);
+    refreshTrials();
+  }));
+  $("stop-abort").addEventListener("click", () => guarded(async () => {
+    const res = await api("POST", "/api/trials/current/stop", { status: "aborted" });
+    say(`trial ${res.id} aborted`, true);
+    refreshTrials();
+  }));
+  $("reset").addEventListener("click", () => guarded(async () => {
+    const spec = selectedSpec();
+    await api("POST", "/api/scene/reset", { task: spec.task, goal: spec.goal });
+    say(`scene reset: ${spec.task} / ${spec.goal}`, true);
+  }));
+  $("estop").addEventListener("click", () => guarded(async () => {
+    await api("POST", "/api/estop");
+    say("EMERGENCY STOP engaged");
+  }));
+  $("estop-release").addEventListener("click", () => guarded(async () => {
+    await api("POST", "/api/estop/release");
+    say("e-stop released", true);
+  }));
+
+  // --- live state -----------------------------------------------------------------------
+  let lastTrialId = null;
+  function showState(s) {
+    const badge = $("state-badge");
+    badge.textContent = s.state;
+    badge.className = "badge " + s.state;
+    $("estop-release").hidden = !s.estop;
+    $("l-trial").textContent = s.trial ? `#${s.trial.id} ${s.trial.task}/${s.trial.goal} ${fmt(s.trial.elapsed_s, 1)} s` : `idle (${s.task}/${s.goal})`;
+    $("l-alpha").textContent = fmt(s.alpha, 2);
+    $("l-tcp").textContent = s.p_tcp ? s.p_tcp.map((v) => fmt(v, 3)).join(", ") : "–";
+    $("l-theta").textContent = deg(s.theta_d_rad);
+    $("l-theta-mean").textContent = s.trial ? deg(s.trial.theta_d_mean_rad) : "–";
+    $("l-hz").textContent = fmt(s.loop_hz, 0);
+    $("l-age").textContent = s.input_age_s === null || s.input_age_s === undefined ? "none" : fmt(s.input_age_s * 1000, 0);
+    const flags = [];
+    if (s.estop) flags.push("E-STOP");
+    if (s.stale_input && s.trial) flags.push("stale input");
+    if (s.speed_limited) flags.push("speed limit");
+    if (s.workspace_limited) flags.push("workspace limit");
+    if (s.at_goal) flags.push("at goal");
+    else if (s.goal_limited) flags.push("slowing near goal");
+    $("l-safety").textContent = flags.length ? flags.join(", ") : "ok";
+    $("l-grasp").textContent = (s.grasp_phase || "–") +
+      (s.goal_distance_m === undefined ? "" : ` · ${fmt(s.goal_distance_m * 100, 1)} cm to goal`);
+    $("l-driver").textContent = s.driver || "nobody";
+    const trialId = s.trial ? s.trial.id : null;
+    if (trialId !== lastTrialId) { lastTrialId = trialId; refreshTrials(); }
+  }
+
+  // --- trials -----------------------------------------------------------------------------
+  async function refreshTrials() {
+    const rows = await api("GET", "/api/trials?limit=15");
+    const body = $("trials");
+    body.innerHTML = "";
+    for (const t of rows) {
+      const tr = document.createElement("tr");
+      const alpha = t.alpha_mode === "fixed" ? fmt(t.alpha_initial, 2) : `dial ${fmt(t.alpha_initial, 2)}`;
+      const cells = [t.id, t.task, t.goal, alpha, t.status,
+        t.grasp_success === null ? "–" : (t.grasp_success ? "yes" : "no"),
+        fmt(t.duration_s, 1), fmt(t.path_length_m, 3), fmt(t.alpha_mean, 2), t.alpha_changes ?? "–",
+        deg(t.theta_d_mean_rad)];
+      for (const c of cells) { const td = document.createElement("td"); td.textContent = c; tr.appendChild(td); }
+      body.appendChild(tr);
+    }
+  }
+
+  // --- input and mapping -------------------------------------------------------------------
+  const driver = new SoaInput.Driver({
+    wsUrl: (location.protocol === "https:" ? "wss://" : "ws://") + location.host + "/ws/input",
+    name: "panel",
+    onState: showState,
+    onStatus: (st) => {
+      $("visibility").hidden = st.visible;
+      $("input-status").textContent = `${st.connected ? "connected" : "disconnected"} · ${st.driver ? "this page drives" : "watching"} · ${st.gamepad ? "joystick: " + st.gamepad : "keyboard only"}`;
+      $("pad-name").textContent = st.gamepad ? `Joystick: ${st.gamepad} (${st.os})` : "No joystick yet: press a button or move the stick.";
+    },
+    onError: (err) => say("input refused: " + err),
+  });
+  window.soaDriver = driver;  // for the browser tests and the console
+  $("take-over").addEventListener("click", () => driver.claim(true));
+  $("give-up").addEventListener("click", () => driver.release());
+
+  const MAP_FIELDS = ["x_axis", "y_axis", "twist_axis", "dial_axis", "grasp_button"];
+  const INVERT_FIELDS = ["invert_x", "invert_y", "invert_twist", "invert_dial"];
+  let shownPad = null;
+
+  function showMapping(pad) {
+    const m = driver.mappingFor(pad);
+    for (const f of MAP_FIELDS) {
+      const sel = $("m-" + f);
+      sel.innerHTML = "";
+      const n = f === "grasp_button" ? pad.buttons.length : pad.axes.length;
+      if (f === "dial_axis") sel.add(new Option("none (keyboard [ ])", ""));
+      for (let i = 0; i < n; i++) sel.add(new Option(String(i), String(i)));
+      sel.value = m[f] === null || m[f] === undefined ? "" : String(m[f]);
+    }
+    for (const f of INVERT_FIELDS) $("m-" + f).checked = !!m[f];
+  }
+
+  function mappingFromForm(pad) {
+    const m = { gamepad_id: pad.id, os: driver.os };
+    for (const f of MAP_FIELDS) { const v = $("m-" + f).value; m[f] = v === "" ? null : Number(v); }
+    for (const f of INVERT_FIELDS) m[f] = $("m-" + f).checked;
+    return m;
+  }
+
+  for (const f of [...MAP_FIELDS, ...INVERT_FIELDS]) {
+    $("m-" + f).addEventListener("change", () => {
+      const pad = driver.gamepad();
+      if (pad) driver.mappings[pad.id + "|" + driver.os] = mappingFromForm(pad);
+    });
+  }
+  $("save-mapping").addEventListener("click", () => guarded(async () => {
+    const pad = driver.gamepad();
+    if (!pad) throw new Error("no joystick to map: press one of its buttons first");
+    const saved = await api("PUT", "/api/gamepad-mappings", mappingFromForm(pad));
+    driver.mappings[saved.gamepad_id + "|" + saved.os] = saved;
+    say("mapping saved for " + saved.gamepad_id, true);
+  }));
+
+  function liveMapping() {
+    const last = driver.last;
+    if (last) {
+      const { input, raw } = last;
+      $("v-x").textContent = fmt(input.x, 2);
+      $("v-y").textContent = fmt(input.y, 2);
+      $("v-twist").textContent = fmt(input.twist, 2);
+      $("v-alpha").textContent = fmt(input.alpha, 2);
+      $("v-grasp").textContent = input.grasp ? "pressed" : "–";
+      $("raw-axes").textContent = raw ? `axes [${raw.axes.map((a) => a.toFixed(2)).join(", ")}] buttons [${raw.buttons.map((b) => (b ? 1 : 0)).join("")}]` : "";
+      const pad = driver.gamepad();
+      if (pad && pad.id !== shownPad) { shownPad = pad.id; showMapping(pad); }
+    }
+    setTimeout(liveMapping, 100);
+  }
+
+  // --- start ----------------------------------------------------------------------------------
+  guarded(async () => {
+    const [health, taskList, mappings] = await Promise.all([
+      api("GET", "/api/health"), api("GET", "/api/tasks"), api("GET", "/api/gamepad-mappings"),
+    ]);
+    tasks = taskList.tasks;
+    for (const t of tasks) $("task").add(new Option(t.name, t.name));
+    $("task").value = "cylinder";
+    fillGoals();
+    driver.setMappings(mappings);
+    const host = location.hostname;
+    // On loopback, load the 3D view from the other loopback name: a cross-site frame gets
+    // its own renderer process, so its WebGL rendering cannot starve this page's input.
+    const viewHost = { "127.0.0.1": "localhost", localhost: "127.0.0.1" }[host] || host;
+    $("view").src = `http://${viewHost}:${health.viser_experimenter_port}/`;
+    $("participant-link").href = `http://${host}:${health.viser_port}/`;
+    driver.start();
+    liveMapping();
+    refreshTrials();
+    // A finished trial's metrics are stored a moment after it ends: keep the list fresh.
+    setInterval(() => refreshTrials().catch(() => {}), 2000);
+  });
+})();

@@ -1,0 +1,181 @@
+"""Every HTTP route, including the bad inputs, against the real running service."""
+
+from __future__ import annotations
+
+import io
+import time
+import zipfile
+
+import pytest
+from fastapi.testclient import TestClient
+
+from backend.control.service import wait_until
+
+
+def state(client: TestClient) -> dict:
+    res = client.get("/api/state")
+    assert res.status_code == 200
+    return res.json()
+
+
+def ensure_idle(client: TestClient) -> None:
+    client.post("/api/estop/release")
+    if state(client)["trial"] is not None:
+        assert client.post("/api/trials/current/stop").status_code == 200
+
+
+def test_health_reports_robot_ports_and_rate(client: TestClient):
+    assert wait_until(lambda: client.get("/api/health").json()["loop_hz"] is not None, 5.0)
+    time.sleep(1.5)  # the first rate figure includes start-up
+    body = client.get("/api/health").json()
+    assert body["status"] == "ok"
+    assert body["robot"] == "twin"
+    assert body["loop_running"] is True
+    assert isinstance(body["viser_port"], int)
+    assert isinstance(body["viser_experimenter_port"], int)
+    assert body["viser_port"] != body["viser_experimenter_port"]
+    assert 400 < body["loop_hz"] < 600
+    assert body["database"].startswith("sqlite")
+
+
+def test_panel_is_served(client: TestClient):
+    res = client.get("/", follow_redirects=True)
+    assert res.status_code == 200
+    assert "experimenter panel" in res.text
+    assert client.get("/static/input.js").status_code == 200
+
+
+def test_tasks_lists_every_goal(client: TestClient):
+    body = client.get("/api/tasks").json()
+    goals = {t["name"]: t["goals"] for t in body["tasks"]}
+    assert goals["cylinder"] == ["near", "far"]
+    assert goals["golf_ball"] == ["near", "far"]
+    assert goals["tomato_paste"] == ["default"]
+    assert body["experimental"] == ["cylinder", "golf_ball"]
+
+
+def test_trial_lifecycle(client: TestClient):
+    ensure_idle(client)
+    res = client.post(
+        "/api/trials",
+        json={"task": "golf_ball", "goal": "near", "alpha_mode": "fixed", "alpha": 0.25},
+    )
+    assert res.status_code == 201, res.text
+    trial_id = res.json()["id"]
+    live = state(client)
+    assert live["state"] == "running"
+    assert live["trial"]["id"] == trial_id
+    assert live["alpha"] == 0.25
+    again = client.post("/api/trials", json={"task": "cylinder", "goal": "far"})
+    assert again.status_code == 409
+    assert "still running" in again.json()["detail"]
+    assert (
+        client.post("/api/scene/reset", json={"task": "cylinder", "goal": "far"}).status_code == 409
+    )
+    time.sleep(0.3)
+    res = client.post("/api/trials/current/stop", json={"status": "aborted"})
+    assert res.status_code == 200
+    assert res.json() == {"id": trial_id, "status": "aborted"}
+    assert client.post("/api/trials/current/stop").status_code == 409
+
+    def closed() -> bool:
+        return client.get(f"/api/trials/{trial_id}").json()["status"] == "aborted"
+
+    assert wait_until(closed, 5.0)
+    trial = client.get(f"/api/trials/{trial_id}").json()
+    assert trial["task"] == "golf_ball"
+    assert trial["goal"] == "near"
+    assert trial["alpha_mode"] == "fixed"
+    assert trial["alpha_initial"] == 0.25
+    assert trial["samples_count"] > 50
+    assert trial["alpha_mean"] == pytest.approx(0.25)
+    listed = client.get("/api/trials", params={"limit": 5}).json()
+    assert listed[0]["id"] == trial_id
+
+
+@pytest.mark.parametrize(
+    "body",
+    [
+        {"task": "cylinder", "goal": "far", "colour": "red"},  # unknown field
+        {"task": "cylinder", "goal": "far", "alpha": 1.5},
+        {"task": "cylinder", "goal": "far", "alpha": -0.1},
+        {"task": "cylinder", "goal": "far", "alpha_mode": "sometimes"},
+        {"task": "banana", "goal": "far"},
+        {"task": "cylinder", "goal": "default"},
+        {"task": "cylinder"},
+    ],
+)
+def test_bad_trial_requests_are_refused_and_change_nothing(client: TestClient, body: dict):
+    ensure_idle(client)
+    before = client.get("/api/trials", params={"limit": 1}).json()
+    res = client.post("/api/trials", json=body)
+    assert res.status_code == 422, res.text
+    assert state(client)["trial"] is None
+    assert client.get("/api/trials", params={"limit": 1}).json() == before
+
+
+def test_scene_reset(client: TestClient):
+    ensure_idle(client)
+    res = client.post("/api/scene/reset", json={"task": "tomato_paste", "goal": "default"})
+    assert res.status_code == 200
+    assert wait_until(lambda: state(client)["task"] == "tomato_paste", 2.0)
+    assert (
+        client.post("/api/scene/reset", json={"task": "tomato_paste", "goal": "far"}).status_code
+        == 422
+    )
+    assert client.post("/api/scene/reset", json={"task": "cylinder"}).status_code == 422
+
+
+def test_unknown_trial_is_404(client: TestClient):
+    assert client.get("/api/trials/999999").status_code == 404
+    assert client.get("/api/trials", params={"limit": 0}).status_code == 422
+
+
+def test_estop_stops_and_blocks_trials(client: TestClient):
+    ensure_idle(client)
+    res = client.post("/api/trials", json={"task": "cylinder", "goal": "near"})
+    trial_id = res.json()["id"]
+    assert client.post("/api/estop").json() == {"estop": True}
+    live = state(client)
+    assert live["state"] == "estop"
+    assert live["trial"] is None
+    assert wait_until(
+        lambda: client.get(f"/api/trials/{trial_id}").json()["status"] == "aborted", 5
+    )
+    refused = client.post("/api/trials", json={"task": "cylinder", "goal": "near"})
+    assert refused.status_code == 409
+    assert "emergency stop" in refused.json()["detail"]
+    assert client.post("/api/estop/release").json() == {"estop": False}
+    assert state(client)["state"] == "idle"
+
+
+def test_gamepad_mappings_round_trip_and_validate(client: TestClient):
+    mapping = {
+        "gamepad_id": "Logitech Extreme 3D (Vendor: 046d Product: c215)",
+        "os": "windows",
+        "x_axis": 0,
+        "y_axis": 1,
+        "twist_axis": 5,
+        "dial_axis": 6,
+        "grasp_button": 0,
+    }
+    res = client.put("/api/gamepad-mappings", json=mapping)
+    assert res.status_code == 200
+    saved = client.get("/api/gamepad-mappings").json()
+    assert any(m["twist_axis"] == 5 and m["os"] == "windows" for m in saved)
+    bad = client.put("/api/gamepad-mappings", json={**mapping, "twist_axis": 99})
+    assert bad.status_code == 422
+    bad = client.put("/api/gamepad-mappings", json={**mapping, "extra": 1})
+    assert bad.status_code == 422
+
+
+def test_export_download_is_a_zip_of_csv_and_codebook(client: TestClient):
+    res = client.get("/api/export")
+    assert res.status_code == 200
+    assert res.headers["content-type"] == "application/zip"
+    with zipfile.ZipFile(io.BytesIO(res.content)) as zf:
+        names = set(zf.namelist())
+        assert {"trials.csv", "samples.csv", "events.csv", "codebook.csv"} <= names
+        trials = zf.read("trials.csv").decode().splitlines()
+        assert trials[0].startswith("id,")
+        assert len(trials) >= 2

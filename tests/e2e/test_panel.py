@@ -1,0 +1,141 @@
+"""The experimenter panel in a real browser, driving the real server process.
+
+Keyboard, then an injected gamepad (the Gamepad API overridden in an init
+script, as a USB joystick would appear), the alpha bar on the participant's
+viser display, a grasp, the end of the trial, and the export download.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import time
+import zipfile
+
+from playwright.sync_api import Browser, Page, expect
+
+from tests.e2e.conftest import Server
+
+FAKE_PAD = """
+window.__pad = {
+  id: "Logitech Extreme 3D (Vendor: 046d Product: c215)", index: 0, connected: true,
+  mapping: "", timestamp: 0, axes: [0, 0, 0, 0],
+  buttons: Array.from({length: 12}, () => ({pressed: false, touched: false, value: 0})),
+};
+Navigator.prototype.getGamepads = function () { return [window.__pad, null, null, null]; };
+"""
+
+
+def tcp(server: Server) -> list[float]:
+    with server.api() as api:
+        return api.get("/api/state").json()["p_tcp"]
+
+
+def set_pad(page: Page, *, axes: list[float] | None = None, grasp: bool | None = None) -> None:
+    if axes is not None:
+        page.evaluate("(a) => { window.__pad.axes = a; window.__pad.timestamp += 1; }", axes)
+    if grasp is not None:
+        page.evaluate(
+            "(g) => { window.__pad.buttons[0] = {pressed: g, touched: g, value: g ? 1 : 0}; }",
+            grasp,
+        )
+
+
+def wait_for(predicate, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def test_a_whole_trial_from_the_panel(browser: Browser, server: Server, tmp_path):
+    context = browser.new_context(accept_downloads=True, viewport={"width": 1100, "height": 700})
+    context.add_init_script(FAKE_PAD)
+    page = context.new_page()
+    errors: list[str] = []
+    page.on("pageerror", lambda exc: errors.append(str(exc)))
+    page.goto(server.base_url + "/")
+    expect(page.get_by_test_id("state")).to_have_text("idle", timeout=20_000)
+    expect(page.get_by_test_id("input-status")).to_contain_text("this page drives")
+
+    # The participant's monitor is another window (its own context), so the panel stays a
+    # visible, foreground page: a background tab gets no animation frames and sends no input.
+    display_context = browser.new_context(viewport={"width": 640, "height": 480})
+    participant = display_context.new_page()
+    participant.goto(f"http://127.0.0.1:{server.viser_port}/")
+    expect(participant.get_by_text("Assistance:")).to_be_visible(timeout=30_000)
+    page.bring_to_front()
+    assert page.evaluate("document.visibilityState") == "visible"
+
+    page.get_by_test_id("task").select_option("tomato_paste")
+    page.get_by_test_id("goal").select_option("default")
+    page.get_by_test_id("mode-dial").check()
+    page.get_by_test_id("start").click(no_wait_after=True)
+    expect(page.get_by_test_id("state")).to_have_text("running", timeout=10_000)
+
+    # Keyboard: the up arrow pushes the TCP forward (+x).
+    page.locator("body").click(position={"x": 5, "y": 5})
+    x0 = tcp(server)[0]
+    page.keyboard.down("ArrowUp")
+    time.sleep(1.0)
+    page.keyboard.up("ArrowUp")
+    assert tcp(server)[0] > x0 + 0.02, "the keyboard did not move the arm forward"
+
+    # The gamepad appears after its first input event; its mapping screen shows it.
+    page.evaluate("window.dispatchEvent(new Event('gamepadconnected'))")
+    set_pad(page, axes=[0, 0, 0, 0])
+    expect(page.get_by_test_id("pad-name")).to_contain_text("Extreme 3D")
+    # Stick left (axis 0 negative) moves the TCP to the participant's left (+y).
+    y0 = tcp(server)[1]
+    set_pad(page, axes=[-1, 0, 0, 0])
+    time.sleep(1.0)
+    set_pad(page, axes=[0, 0, 0, 0])
+    assert tcp(server)[1] > y0 + 0.02, "the joystick did not move the arm left"
+
+    # The throttle is the dial: fully forward (-1, inverted) is alpha = 1.
+    set_pad(page, axes=[0, 0, 0, -1])
+    expect(page.get_by_test_id("live-alpha")).to_have_text("1.00", timeout=5_000)
+    expect(participant.get_by_text("Assistance: 100 %")).to_be_visible(timeout=10_000)
+    set_pad(page, axes=[0, 0, 0, 0.5])  # alpha = 0.25
+    expect(participant.get_by_text("Assistance: 25 %")).to_be_visible(timeout=10_000)
+
+    # Full assistance steers any push to the goal: push forward until the arm stops there.
+    set_pad(page, axes=[0, -1, 0, -1])
+    wait_for(
+        lambda: "at goal" in page.get_by_test_id("live-safety").inner_text(),
+        30.0,
+        "the arm to reach the goal",
+    )
+    set_pad(page, axes=[0, 0, 0, -1], grasp=True)
+    time.sleep(0.3)
+    set_pad(page, grasp=False)
+    expect(page.get_by_test_id("state")).to_have_text("idle", timeout=30_000)
+    expect(page.get_by_test_id("trials").locator("tbody tr").first).to_contain_text(
+        "yes", timeout=10_000
+    )
+
+    with page.expect_download() as info:
+        page.get_by_test_id("export").click()
+    archive = tmp_path / "export.zip"
+    info.value.save_as(archive)
+    with zipfile.ZipFile(archive) as zf:
+        trials = list(csv.DictReader(io.StringIO(zf.read("trials.csv").decode())))
+        samples = list(csv.DictReader(io.StringIO(zf.read("samples.csv").decode())))
+        events = list(csv.DictReader(io.StringIO(zf.read("events.csv").decode())))
+        codebook = list(csv.DictReader(io.StringIO(zf.read("codebook.csv").decode())))
+    trial = trials[-1]
+    assert trial["task"] == "tomato_paste"
+    assert trial["status"] == "ok"
+    assert trial["grasp_success"].lower() in ("true", "1")
+    mine = [s for s in samples if s["trial_id"] == trial["id"]]
+    assert len(mine) == int(trial["samples_count"]) > 500
+    assert [int(s["tick"]) for s in mine] == list(range(len(mine)))
+    kinds = {e["kind"] for e in events if e["trial_id"] == trial["id"]}
+    assert {"trial_start", "alpha_change", "button", "grasp_result", "trial_end"} <= kinds
+    assert {row["file"] for row in codebook} >= {"trials.csv", "samples.csv", "events.csv"}
+    assert not errors, errors
+    participant.screenshot(path=str(tmp_path / "participant.png"))
+    display_context.close()
+    context.close()

@@ -1,0 +1,45 @@
+"""The storage benchmarks run end to end on tiny sizes and report sane figures."""
+
+from __future__ import annotations
+
+import sqlite3
+
+from backend.storage.bench import bench_export, bench_writer, make_sample_db
+
+
+def test_make_sample_db_builds_realistic_rows(tmp_path):
+    make_sample_db(tmp_path / "g.db", 40_000)
+    with sqlite3.connect(tmp_path / "g.db") as con:
+        n, trials, nulls, ages = con.execute(
+            "SELECT count(*), count(DISTINCT trial_id), sum(theta_d IS NULL), "
+            "sum(input_age IS NULL) FROM samples"
+        ).fetchone()
+        orphans = con.execute(
+            "SELECT count(*) FROM samples WHERE trial_id NOT IN (SELECT id FROM trials)"
+        ).fetchone()[0]
+    assert (n, trials, orphans) == (40_000, 3, 0)
+    assert 0.05 * n < nulls < 0.15 * n and ages == 30
+
+
+def test_bench_export_compares_with_the_sqlite_cli(tmp_path):
+    lines = []
+    figures = bench_export(20_000, workdir=tmp_path, progress=lines.append)
+    assert figures["rows"] == 20_000
+    assert figures["cli_s"] > 0 and figures["ours_s"] > 0
+    assert figures["ratio"] == figures["cli_s"] / figures["ours_s"]
+    assert figures["peak_rss_mb"] > 0 and figures["out_mb"] > 0
+    assert any("sqlite3 CLI" in m for m in lines)
+    assert not list(tmp_path.iterdir()), "the benchmark left files behind"
+
+
+def test_bench_writer_reports_rates_and_lags():
+    lines = []
+    figures = bench_writer(seconds=0.4, rate_hz=500.0, progress=lines.append)
+    rt = figures["realtime"]
+    assert rt["samples"] == 200 + 2000  # the timed ones, then the back-to-back burst
+    assert rt["events"] == 2 and rt["failed_attempts"] == 0
+    assert rt["commit_lag_ms"]["p50"] > 0 and rt["append_us"]["max"] > 0
+    flat = figures["flat_out"]
+    assert flat["samples"] > 200 and flat["samples_per_s"] > 0
+    assert flat["x_rate_hz"] == flat["samples_per_s"] / 500.0
+    assert lines

@@ -1,0 +1,115 @@
+"""Alembic: empty database to head on SQLite and PostgreSQL, schema equal to the models."""
+
+from __future__ import annotations
+
+import sqlite3
+
+import pytest
+from alembic.autogenerate import compare_metadata
+from alembic.runtime.migration import MigrationContext
+from alembic.script import ScriptDirectory
+from sqlalchemy import inspect
+
+from backend.storage.db import (
+    alembic_config,
+    current_revision,
+    default_database_url,
+    downgrade,
+    make_engine,
+    normalize_url,
+    upgrade,
+)
+from backend.storage.models import Base
+
+HEAD = ScriptDirectory.from_config(alembic_config()).get_current_head()
+
+
+def test_there_is_one_head_and_it_is_the_initial_revision():
+    assert HEAD == "0001"
+
+
+def test_upgrade_from_empty_to_head_gives_the_models_schema(db_url):
+    engine = make_engine(db_url)
+    try:
+        assert current_revision(engine) is None
+        assert inspect(engine).get_table_names() == []
+        upgrade(engine)
+        assert current_revision(engine) == HEAD
+        assert set(inspect(engine).get_table_names()) == {
+            "alembic_version",
+            "trials",
+            "samples",
+            "events",
+        }
+        with engine.connect() as conn:
+            diff = compare_metadata(
+                MigrationContext.configure(conn, opts={"compare_type": True}), Base.metadata
+            )
+        assert diff == []
+        upgrade(engine)  # at head already: nothing to do
+        assert current_revision(engine) == HEAD
+    finally:
+        engine.dispose()
+
+
+def test_downgrade_to_base_drops_everything_and_upgrade_by_url_works(db_url):
+    upgrade(db_url)
+    downgrade(db_url)
+    engine = make_engine(db_url)
+    try:
+        assert set(inspect(engine).get_table_names()) == {"alembic_version"}
+        assert current_revision(engine) is None
+        upgrade(engine)
+        assert current_revision(engine) == HEAD
+    finally:
+        engine.dispose()
+
+
+def test_samples_primary_key_is_trial_and_tick(engine):
+    pk = inspect(engine).get_pk_constraint("samples")
+    assert pk["constrained_columns"] == ["trial_id", "tick"]
+    fks = inspect(engine).get_foreign_keys("samples")
+    assert [(fk["referred_table"], fk["constrained_columns"]) for fk in fks] == [
+        ("trials", ["trial_id"])
+    ]
+
+
+def test_sqlite_connections_get_wal_normal_sync_busy_timeout_and_foreign_keys(tmp_path):
+    engine = make_engine(f"sqlite:///{tmp_path}/sub/dir/x.db", busy_timeout_ms=1234)
+    try:
+        with engine.connect() as conn:
+            pragma = {
+                name: conn.exec_driver_sql(f"PRAGMA {name}").scalar()
+                for name in ("journal_mode", "synchronous", "busy_timeout", "foreign_keys")
+            }
+        assert pragma == {
+            "journal_mode": "wal",
+            "synchronous": 1,  # NORMAL
+            "busy_timeout": 1234,
+            "foreign_keys": 1,
+        }
+    finally:
+        engine.dispose()
+    # WAL is a property of the file: a plain connection sees it too.
+    with sqlite3.connect(tmp_path / "sub" / "dir" / "x.db") as con:
+        assert con.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+
+
+def test_default_url_is_the_sqlite_file_in_the_data_dir(monkeypatch, tmp_path):
+    monkeypatch.delenv("SOALAB_DATABASE_URL", raising=False)
+    monkeypatch.setenv("SOALAB_DATA_DIR", str(tmp_path / "d"))
+    assert default_database_url() == f"sqlite:///{tmp_path}/d/soalab.db"
+    monkeypatch.setenv("SOALAB_DATABASE_URL", "postgresql://u@h/db")
+    assert default_database_url() == "postgresql://u@h/db"
+    assert normalize_url("postgresql://u@h/db").drivername == "postgresql+psycopg"
+
+
+def test_in_memory_sqlite_is_refused_by_the_writer():
+    from backend.storage.writer import SampleWriter  # noqa: PLC0415
+
+    engine = make_engine("sqlite://")
+    try:
+        with pytest.raises(ValueError, match="in-memory"):
+            SampleWriter(engine)
+    finally:
+        engine.dispose()
