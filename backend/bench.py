@@ -18,7 +18,13 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from backend.control.loop import ControlLoop, LoopConfig, RealTimeClock, RunStats
+from backend.control.loop import (
+    ControlLoop,
+    LoopConfig,
+    RealTimeClock,
+    RunStats,
+    raise_thread_priority,
+)
 from backend.control.sample import Sample
 from backend.control.scripted_trial import run_scripted_trial
 from backend.inputs.scripted import DialPolicy, ParticipantProfile, ScriptedParticipant
@@ -64,15 +70,26 @@ class ProfiledTwinRobot(TwinRobot):
         return sent
 
 
-def measure_floor_ns(twin: Twin, steps: int, substeps: int = 1) -> list[int]:
+def measure_floor_ns(
+    twin: Twin, steps: int, substeps: int = 1, *, paced_hz: float | None = None
+) -> list[int]:
     """Time ``steps`` bare control periods of IK plus physics on ``twin`` (ns each).
 
     The TCP is driven around a slow circle so the arm moves as in a trial; the
     twin is reset every 2 s of simulated time so it never drifts to a limit.
+    With ``paced_hz`` each period starts on a ``RealTimeClock`` deadline, as the
+    loop's ticks do: on this kind of machine a thread that sleeps between short
+    bursts of work runs each burst several times slower than back to back (the
+    core idles and its caches go cold), so only a floor paced like the loop
+    measures what the loop itself adds.
     """
     out: list[int] = []
     twin.reset("cylinder", "far")
+    clock = RealTimeClock() if paced_hz else None
+    start = clock.now() if clock else 0.0
     for i in range(steps):
+        if clock is not None and paced_hz:
+            clock.sleep_until(start + i / paced_hz)
         if twin.time >= 2.0:
             twin.reset("cylinder", "far")
         phase = 2.0 * math.pi * twin.time / 2.0
@@ -82,7 +99,6 @@ def measure_floor_ns(twin: Twin, steps: int, substeps: int = 1) -> list[int]:
             twin.ik_step(v)
             twin.physics_step()
         out.append(time.perf_counter_ns() - t0)
-        del i
     return out
 
 
@@ -98,7 +114,8 @@ def bench_loop(seconds: float = 60.0, rate_hz: float = 500.0, *, seed: int = 0) 
     robot.reset("cylinder", "far")
     substeps = round(1.0 / (rate_hz * robot.timestep_s))
     floor_twin = Twin(timestep=robot.timestep_s)
-    floor_ns = measure_floor_ns(floor_twin, 2000, substeps)
+    hot_ns = measure_floor_ns(floor_twin, 2000, substeps)
+    floor_ns = measure_floor_ns(floor_twin, 1000, substeps, paced_hz=rate_hz)
 
     waypoints = [goal_position("cylinder", "far"), np.array(START_TCP_POSITION, dtype=float)]
     profile = ParticipantProfile(
@@ -133,10 +150,14 @@ def bench_loop(seconds: float = 60.0, rate_hz: float = 500.0, *, seed: int = 0) 
         clock=RealTimeClock(),
         on_tick=on_tick,
     )
+    raise_thread_priority()  # as the service's control thread runs
     stats = loop.run(duration_s=seconds)
-    floor_ns += measure_floor_ns(floor_twin, 2000, substeps)
+    floor_ns += measure_floor_ns(floor_twin, 1000, substeps, paced_hz=rate_hz)
+    hot_ns += measure_floor_ns(floor_twin, 2000, substeps)
     robot.disconnect()
-    return _loop_figures(stats, rate_hz, timings, robot, floor_ns, legs[0])
+    figures = _loop_figures(stats, rate_hz, timings, robot, floor_ns, legs[0])
+    figures["floor_back_to_back_us"] = {"p50": float(np.percentile(np.asarray(hot_ns) / 1e3, 50))}
+    return figures
 
 
 def _loop_figures(
@@ -184,6 +205,7 @@ def _loop_figures(
                 "input_and_state_read": both(read_us),
             },
         },
+        # Bare IK + physics, paced on the same clock as the loop (see measure_floor_ns).
         "floor_us": {"p50": floor_p50},
         "compute_ratio_to_floor": tick_p50 / floor_p50,
         "participant_legs": legs,

@@ -183,6 +183,22 @@ def _cmd_bench_writer(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench_serve(args: argparse.Namespace) -> int:
+    from backend.bench_server import bench_serve  # noqa: PLC0415
+
+    figures = bench_serve(args.seconds, progress=lambda msg: print(msg, flush=True))
+    _emit(figures, "bench serve", args.json)
+    return 0
+
+
+def _cmd_bench_view(args: argparse.Namespace) -> int:
+    from backend.view.bench import bench_view  # noqa: PLC0415
+
+    figures = bench_view(args.seconds)
+    _emit(figures, "bench view", args.json)
+    return 0
+
+
 def _unit_interval(text: str) -> float:
     value = float(text)
     if not 0.0 <= value <= 1.0:
@@ -245,6 +261,16 @@ def build_parser() -> argparse.ArgumentParser:
     bwr.add_argument("--url", default=None, help="database URL (default: a temp SQLite file)")
     bwr.add_argument("--json", action="store_true", help="last stdout line: one JSON object")
     bwr.set_defaults(func=_cmd_bench_writer)
+    bsrv = bench.add_parser(
+        "serve", help="the running service with the panel and display open in Chromium"
+    )
+    bsrv.add_argument("--seconds", type=_positive(float), default=30.0)
+    bsrv.add_argument("--json", action="store_true", help="last stdout line: one JSON object")
+    bsrv.set_defaults(func=_cmd_bench_serve)
+    bview = bench.add_parser("view", help="3D view frame times and their effect on the loop")
+    bview.add_argument("--seconds", type=_positive(float), default=5.0)
+    bview.add_argument("--json", action="store_true", help="last stdout line: one JSON object")
+    bview.set_defaults(func=_cmd_bench_view)
     return parser
 
 

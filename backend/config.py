@@ -34,6 +34,9 @@ class Settings(BaseSettings):
     control_rate_hz: float | None = Field(
         None, gt=0, le=2000, description="control loop rate; default: the robot's own (twin 500)"
     )
+    viser_host: str = Field(
+        "127.0.0.1", description="address the 3D views listen on (0.0.0.0: every interface)"
+    )
     viser_port: int = Field(8080, ge=0, le=65535, description="participant display (viser)")
     viser_experimenter_port: int = Field(
         8081, ge=0, le=65535, description="experimenter 3D view with overlays (viser)"

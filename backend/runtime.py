@@ -65,7 +65,14 @@ class Runtime:
     def start(self) -> Runtime:
         """Start the control loop and the 3D views."""
         self.service.start()
-        self.view = ViewService.start(self.service, self.settings)
+        try:
+            self.view = ViewService.start(
+                self.service, self.settings, host=self.settings.viser_host
+            )
+        except BaseException:
+            self.service.shutdown()
+            self.store.close()
+            raise
         self.viser_port = self.view.participant_port
         self.viser_experimenter_port = self.view.experimenter_port
         log.info(

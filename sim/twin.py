@@ -250,6 +250,29 @@ class Twin:
         mujoco.mju_mat2Quat(quat, self._s.data.site_xmat[self._s.site_id])
         return quat
 
+    def read_all(
+        self,
+    ) -> tuple[float, FloatArray, FloatArray, FloatArray, FloatArray, float]:
+        """Everything a control tick reads, in one call (copies).
+
+        ``(time s, tcp_position (3,), tcp_quaternion (4,), q (7,), dq (7,),
+        gripper_opening m)``: the same values as the single accessors, at a third
+        of their combined cost.
+        """
+        s = self._s
+        d = s.data
+        sid = s.site_id
+        quat = np.empty(4)
+        mujoco.mju_mat2Quat(quat, d.site_xmat[sid])
+        return (
+            float(d.time),
+            d.site_xpos[sid].copy(),
+            quat,
+            d.qpos[:7].copy(),
+            d.qvel[:7].copy(),
+            self.gripper_opening(),
+        )
+
     def tcp_rotation(self) -> FloatArray:
         """TCP orientation as a rotation matrix (base frame, (3, 3), columns = TCP axes); a copy."""
         return self._s.data.site_xmat[self._s.site_id].reshape(3, 3).copy()

@@ -65,6 +65,16 @@ def live_state(rt: RuntimeDep) -> dict[str, Any]:
     return rt.state()
 
 
+@router.get("/loop-stats")
+def loop_stats(rt: RuntimeDep) -> dict[str, Any]:
+    """Loop timing over its newest minute, the writer's counters and the 3D view's frame times."""
+    return {
+        "loop": rt.service.loop_health(),
+        "writer": rt.store.writer_stats(),
+        "view": rt.view.stats() if rt.view is not None else None,
+    }
+
+
 @router.get("/tasks")
 def tasks() -> dict[str, Any]:
     """The tasks and their goal poses."""

@@ -14,11 +14,14 @@ the very same tick.
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
+import os
 import threading
 import time
-from collections.abc import Callable
+from collections import deque
+from collections.abc import Callable, MutableSequence
 from dataclasses import dataclass, field, replace
 from typing import Protocol
 
@@ -46,6 +49,36 @@ FloatArray = npt.NDArray[np.float64]
 _ZERO3 = np.zeros(3)
 _ZERO3.flags.writeable = False
 _ZERO_VEC: Vec3 = (0.0, 0.0, 0.0)
+
+
+#: SCHED_FIFO priority of the control thread where the OS allows it (1-99; 50 is the usual
+#: middle ground for a control loop, below the kernel's own interrupt threads).
+CONTROL_THREAD_RT_PRIORITY = 50
+
+
+def raise_thread_priority() -> None:
+    """Run the calling thread under SCHED_FIFO, so a busy machine cannot make it miss ticks.
+
+    Needs root or CAP_SYS_NICE; without them the loop runs at normal priority and says so.
+    Linux's real-time throttling (95 % by default) keeps a runaway loop from locking the
+    machine.
+    """
+    if not hasattr(os, "sched_setscheduler"):
+        log.info("no real-time scheduling on this OS; the control loop runs at normal priority")
+        return
+    try:
+        os.sched_setscheduler(
+            threading.get_native_id(),
+            os.SCHED_FIFO,
+            os.sched_param(CONTROL_THREAD_RT_PRIORITY),
+        )
+        log.info("control thread runs under SCHED_FIFO priority %d", CONTROL_THREAD_RT_PRIORITY)
+    except OSError as exc:
+        log.warning(
+            "could not give the control thread real-time priority (%s); it runs at normal "
+            "priority, so a busy machine may make it miss ticks (see README, 'Timing')",
+            exc,
+        )
 
 
 class Clock(Protocol):
@@ -163,16 +196,27 @@ class TickTiming:
 
 @dataclass
 class RunStats:
-    """What ``ControlLoop.run`` measured: one entry per tick, times in s."""
+    """What ``ControlLoop.run`` measured: one entry per tick, times in s.
+
+    ``RunStats()`` keeps every tick (benchmarks, tests); ``RunStats.bounded(n)``
+    keeps the newest ``n`` (a service that runs for hours).
+    """
 
     ticks: int = 0
     missed_ticks: int = 0
     #: Start time of each tick on the loop clock (s).
-    tick_starts: list[float] = field(default_factory=list)
+    tick_starts: MutableSequence[float] = field(default_factory=list)
     #: How late each tick started after its deadline (s).
-    lateness: list[float] = field(default_factory=list)
+    lateness: MutableSequence[float] = field(default_factory=list)
     #: Compute time of each tick (ns).
-    compute_ns: list[int] = field(default_factory=list)
+    compute_ns: MutableSequence[int] = field(default_factory=list)
+
+    @classmethod
+    def bounded(cls, n: int) -> RunStats:
+        """Stats that remember only the newest ``n`` ticks (counters stay totals)."""
+        return cls(
+            tick_starts=deque(maxlen=n), lateness=deque(maxlen=n), compute_ns=deque(maxlen=n)
+        )
 
 
 class ControlLoop:
@@ -357,6 +401,9 @@ class ControlLoop:
         """
         stats = stats or RunStats()
         period = self.config.period_s
+        # Everything alive now (models, modules, settings) is long-lived: keep the cyclic
+        # garbage collector from walking it again and again in the middle of a tick.
+        gc.freeze()
         clock = self.clock
         start = clock.now()
         n = 0  # deadline index since start

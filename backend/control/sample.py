@@ -10,8 +10,8 @@ import numpy.typing as npt
 FloatArray = npt.NDArray[np.float64]
 
 
-@dataclass(frozen=True, slots=True)
-class Sample:
+@dataclass(slots=True)
+class Sample:  # not frozen: a frozen init costs 4x, at 500 Hz
     """The record of one control tick.
 
     Times are in seconds on the loop's clock; vectors are in the robot's base

@@ -17,6 +17,7 @@ import math
 import queue
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass
@@ -24,7 +25,14 @@ from typing import Any, Literal, Protocol
 
 import numpy as np
 
-from backend.control.loop import Clock, ControlLoop, LoopConfig, RealTimeClock
+from backend.control.loop import (
+    Clock,
+    ControlLoop,
+    LoopConfig,
+    RealTimeClock,
+    RunStats,
+    raise_thread_priority,
+)
 from backend.control.sample import Sample
 from backend.inputs.hub import InputHub
 from backend.inputs.state import InputSource, InputState
@@ -152,6 +160,11 @@ class ControlService:
         self._supervisor: threading.Thread | None = None
         self._loop_error: BaseException | None = None
         self._tick_listeners: list[Callable[[Sample], None]] = []
+        #: The loop's timing over its newest minute (500 Hz), for the health figures.
+        self.run_stats = RunStats.bounded(30_000)
+        #: Receipt-to-use latency of each new input (s): its age at the first tick using it.
+        self.input_latency_s: deque[float] = deque(maxlen=30_000)
+        self._last_t_read = math.nan
         self.loop = ControlLoop(
             robot,
             self._gate,
@@ -194,9 +207,13 @@ class ControlService:
 
         Listeners must be cheap and must not block or raise (the 3D view copies
         poses into shared memory here); one that raises is logged and removed.
-        Add listeners before ``start``.
+        Safe to call while the loop runs: the next tick sees the new listener.
         """
-        self._tick_listeners.append(listener)
+        self._tick_listeners = [*self._tick_listeners, listener]
+
+    def remove_tick_listener(self, listener: Callable[[Sample], None]) -> None:
+        """Stop calling ``listener`` (no-op when it is not registered)."""
+        self._tick_listeners = [f for f in self._tick_listeners if f is not listener]
 
     @property
     def current_trial_id(self) -> int | None:
@@ -210,8 +227,9 @@ class ControlService:
         return self._thread is not None and self._thread.is_alive()
 
     def _run_loop(self) -> None:
+        raise_thread_priority()
         try:
-            self.loop.run(before_tick=self._apply_intents)
+            self.loop.run(before_tick=self._apply_intents, stats=self.run_stats)
         except BaseException as exc:  # the loop died: say so loudly, keep the data
             self._loop_error = exc
             log.exception("control loop stopped by an error; the arm was stopped")
@@ -361,12 +379,17 @@ class ControlService:
         return trial.trial_id
 
     def _on_tick(self, s: Sample) -> None:
-        for listener in self._tick_listeners:
+        for listener in self._tick_listeners:  # a snapshot: the list is replaced, not mutated
             try:
                 listener(s)
             except Exception:
                 log.exception("tick listener %r failed; removed", listener)
-                self._tick_listeners.remove(listener)
+                self.remove_tick_listener(listener)
+        if math.isfinite(s.input_age):
+            t_read = s.t - s.input_age
+            if t_read != self._last_t_read:
+                self._last_t_read = t_read
+                self.input_latency_s.append(s.input_age)
         times = self._tick_times
         times.append(s.t)
         if len(times) >= 250:
@@ -434,6 +457,38 @@ class ControlService:
                 )
 
     # --- what the panel shows ------------------------------------------------------------
+
+    def loop_health(self) -> dict[str, Any]:
+        """Timing of the loop over its newest minute: period jitter, lateness, input latency.
+
+        Read from another thread while the loop appends; the copies are taken first.
+        """
+        period = self.loop.config.period_s
+        starts = np.array(list(self.run_stats.tick_starts))
+        lateness = np.array(list(self.run_stats.lateness)) * 1e3
+        compute = np.array(list(self.run_stats.compute_ns)) / 1e3
+        latency = np.array(list(self.input_latency_s)) * 1e3
+        jitter = np.abs(np.diff(starts) - period) * 1e3 if starts.size > 1 else np.zeros(0)
+
+        def pct(values: np.ndarray) -> dict[str, float | None]:
+            if values.size == 0:
+                return {"p50": None, "p99": None, "max": None}
+            return {
+                "p50": float(np.percentile(values, 50)),
+                "p99": float(np.percentile(values, 99)),
+                "max": float(values.max()),
+            }
+
+        return {
+            "rate_hz_target": self.loop.config.rate_hz,
+            "window_ticks": int(starts.size),
+            "ticks_total": self.run_stats.ticks,
+            "missed_ticks_total": self.run_stats.missed_ticks,
+            "period_jitter_ms": pct(jitter),
+            "lateness_ms": pct(lateness),
+            "tick_compute_us": pct(compute),
+            "input_receipt_to_use_ms": pct(latency),
+        }
 
     def snapshot(self) -> dict[str, Any]:
         """The live state for the experimenter panel (JSON-ready)."""

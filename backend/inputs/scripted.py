@@ -115,7 +115,11 @@ class ScriptedParticipant:
         if self._seen_t and t <= self._seen_t[-1]:
             return
         self._seen_t.append(t)
-        self._seen_p.append(np.array(p_tcp_base, dtype=float))
+        # Samples hand over their own copy of the position; anything else is copied here.
+        if isinstance(p_tcp_base, np.ndarray) and p_tcp_base.dtype == np.float64:
+            self._seen_p.append(p_tcp_base)
+        else:
+            self._seen_p.append(np.array(p_tcp_base, dtype=float))
         # Forget what is older than the delay needs (keep memory flat on long runs).
         horizon = t - 2.0 * self.profile.reaction_delay_s - 1.0
         if self._seen_t[0] < horizon and len(self._seen_t) > 1024:

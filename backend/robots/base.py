@@ -49,8 +49,8 @@ class GraspPhase(enum.Enum):
         return self in (GraspPhase.SUCCEEDED, GraspPhase.FAILED)
 
 
-@dataclass(frozen=True, slots=True)
-class RobotState:
+@dataclass(slots=True)
+class RobotState:  # not frozen: a frozen init costs 4x, at 500 Hz
     """One reading of the robot.
 
     ``t`` is the robot's own clock (s; simulated time on the twin). Positions are

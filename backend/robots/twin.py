@@ -51,15 +51,9 @@ class TwinRobot(Robot):
 
     def _read_state(self) -> RobotState:
         twin = self.twin
+        t, p_tcp, quat_tcp, q, dq, opening = twin.read_all()
         return RobotState(
-            t=twin.time,
-            p_tcp=twin.tcp_position(),
-            quat_tcp=twin.tcp_quaternion(),
-            q=twin.joint_positions(),
-            dq=twin.joint_velocities(),
-            gripper_opening=twin.gripper_opening(),
-            grasp_phase=_PHASES[twin.grasp_phase],
-            grasp_succeeded=twin.grasp_succeeded,
+            t, p_tcp, quat_tcp, q, dq, opening, _PHASES[twin.grasp_phase], twin.grasp_succeeded
         )
 
     def _command_velocity(self, v_ee_base: FloatArray, dt: float) -> FloatArray:

@@ -17,6 +17,7 @@ events are then inserted directly.
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 import logging
 import os
@@ -192,6 +193,10 @@ class DatabaseTrialStore:
             {name: getattr(e, name) for name in EVENT_COLUMNS}
             for e in self.repo.list_events(trial_id, limit)
         ]
+
+    def writer_stats(self) -> dict[str, Any] | None:
+        """The writer's counters (rows enqueued, committed, rejected, pending; lag in ms)."""
+        return None if self.writer is None else dataclasses.asdict(self.writer.stats())
 
     def flush(self, timeout: float | None = None) -> bool:
         """Wait until everything enqueued so far is committed (default: ``flush_timeout_s``)."""

@@ -1,0 +1,226 @@
+"""The whole service under a realistic load: ``soalab bench serve``.
+
+Starts ``soalab serve`` as its own process (as a lab runs it), opens the
+experimenter panel and the participant display in headless Chromium (Debian's,
+via Playwright), drives a recorded trial from the panel with a joystick
+injected into the page (the Gamepad API overridden, the stick and dial moving
+all the time), and reads the server's own figures: loop period jitter and
+missed ticks, WebSocket receipt-to-use latency, 3D view frame times, and
+whether every tick of the trial was stored.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+import httpx
+
+#: Flags for headless Chromium here; swiftshader gives viser's WebGL a software renderer.
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+]
+
+#: A joystick that keeps moving: the stick circles, the throttle (dial) sweeps.
+MOVING_PAD = """
+window.__pad = {
+  id: "Logitech Extreme 3D (Vendor: 046d Product: c215)", index: 0, connected: true,
+  mapping: "", timestamp: 0, axes: [0, 0, 0, 0],
+  buttons: Array.from({length: 12}, () => ({pressed: false, touched: false, value: 0})),
+};
+Navigator.prototype.getGamepads = function () { return [window.__pad, null, null, null]; };
+setInterval(() => {
+  const t = performance.now() / 1000;
+  window.__pad.axes = [0.8 * Math.sin(t), -0.8 * Math.cos(t), 0.5 * Math.sin(0.7 * t),
+                       Math.sin(0.25 * t)];
+  window.__pad.timestamp += 1;
+}, 16);
+"""
+
+
+def free_port() -> int:
+    """A TCP port nobody listens on right now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def chromium_path() -> str | None:
+    """Debian's Chromium on PATH, if installed."""
+    return shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+@dataclass
+class ServerProcess:
+    """One ``soalab serve`` process on free ports."""
+
+    proc: subprocess.Popen[bytes]
+    base_url: str
+    data_dir: Path
+    log_path: Path
+    viser_port: int
+    viser_experimenter_port: int
+    log_file: IO[bytes] | None = None
+
+    def api(self) -> httpx.Client:
+        """An HTTP client for its API."""
+        return httpx.Client(base_url=self.base_url, timeout=10.0)
+
+    def stop(self, sig: int = signal.SIGTERM, timeout_s: float = 20.0) -> int:
+        """Send ``sig`` and wait; returns the exit status."""
+        try:
+            if self.proc.poll() is None:
+                self.proc.send_signal(sig)
+                try:
+                    self.proc.wait(timeout_s)
+                except subprocess.TimeoutExpired:
+                    self.proc.kill()
+                    self.proc.wait(5)
+                    raise
+            return int(self.proc.returncode)
+        finally:
+            self.close_log()
+
+    def close_log(self) -> None:
+        """Close our handle on its log file."""
+        if self.log_file is not None:
+            self.log_file.close()
+            self.log_file = None
+
+    def log(self) -> str:
+        """What it printed so far."""
+        return self.log_path.read_text(errors="replace")
+
+
+def start_server(
+    data_dir: Path, log_path: Path, *, timeout_s: float = 90.0, env: dict[str, str] | None = None
+) -> ServerProcess:
+    """Start ``soalab serve`` on free ports and wait until its health check answers."""
+    port, viser_port, viser_exp_port = free_port(), free_port(), free_port()
+    full_env = {
+        **os.environ,
+        "SOALAB_VISER_PORT": str(viser_port),
+        "SOALAB_VISER_EXPERIMENTER_PORT": str(viser_exp_port),
+        **(env or {}),
+    }
+    log = log_path.open("ab")
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "backend.cli",
+            "serve",
+            "--port",
+            str(port),
+            "--data-dir",
+            str(data_dir),
+        ],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        env=full_env,
+    )
+    server = ServerProcess(
+        proc, f"http://127.0.0.1:{port}", data_dir, log_path, viser_port, viser_exp_port, log
+    )
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            server.close_log()
+            raise RuntimeError(f"server exited with {proc.returncode}:\n{server.log()}")
+        try:
+            health = httpx.get(server.base_url + "/api/health", timeout=1.0)
+            if health.status_code == 200 and health.json()["loop_hz"]:
+                body = health.json()
+                server.viser_port = body["viser_port"]
+                server.viser_experimenter_port = body["viser_experimenter_port"]
+                return server
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.2)
+    server.stop(signal.SIGKILL)
+    raise RuntimeError(f"server did not answer within {timeout_s} s:\n{server.log()}")
+
+
+def bench_serve(
+    seconds: float = 30.0, *, progress: Callable[[str], None] | None = None
+) -> dict[str, Any]:
+    """Run one recorded trial for ``seconds`` with the panel and the participant display open."""
+    from playwright.sync_api import sync_playwright  # noqa: PLC0415 (a dev dependency)
+
+    say = progress or (lambda _msg: None)
+    chromium = chromium_path()
+    if chromium is None:
+        raise RuntimeError("Chromium is not installed: apt-get install -y chromium")
+    root = Path(tempfile.mkdtemp(prefix="soalab-bench-serve-"))
+    say(f"starting soalab serve (data in {root})")
+    server = start_server(root / "data", root / "server.log")
+    try:
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=chromium, args=CHROMIUM_ARGS)
+            panel_ctx = browser.new_context(viewport={"width": 1280, "height": 800})
+            panel_ctx.add_init_script(MOVING_PAD)
+            panel = panel_ctx.new_page()
+            panel.goto(server.base_url + "/")
+            panel.wait_for_function("window.soaDriver && window.soaDriver.isDriver", timeout=30_000)
+            display_ctx = browser.new_context(viewport={"width": 1280, "height": 800})
+            display = display_ctx.new_page()
+            display.goto(f"http://127.0.0.1:{server.viser_port}/")
+            display.get_by_text("Assistance:").wait_for(timeout=30_000)
+            panel.bring_to_front()
+            with server.api() as api:
+                trial = api.post("/api/trials", json={"task": "cylinder", "goal": "far"})
+                trial.raise_for_status()
+                trial_id = trial.json()["id"]
+                time.sleep(2.0)  # let the first ticks after the reset settle out of the window
+                api.get("/api/loop-stats")
+                say(f"trial {trial_id} running for {seconds:g} s, driven from the panel")
+                t0 = time.monotonic()
+                ticks0 = api.get("/api/loop-stats").json()["loop"]["ticks_total"]
+                time.sleep(seconds)
+                stats = api.get("/api/loop-stats").json()
+                elapsed = time.monotonic() - t0
+                live = api.get("/api/state").json()
+                api.post("/api/trials/current/stop", json={"status": "ok"}).raise_for_status()
+                for _ in range(100):
+                    row = api.get(f"/api/trials/{trial_id}").json()
+                    if row["status"] != "running":
+                        break
+                    time.sleep(0.1)
+                sent = panel.evaluate("window.soaDriver.sent")
+            browser.close()
+        loop = stats["loop"]
+        ticks_in_window = loop["ticks_total"] - ticks0
+        return {
+            "seconds": elapsed,
+            "loop": loop,
+            "ticks_during_measure": ticks_in_window,
+            "view": stats["view"],
+            "writer": stats["writer"],
+            "trial": {
+                "id": trial_id,
+                "samples_stored": row["samples_count"],
+                "status": row["status"],
+            },
+            "panel_inputs_sent": sent,
+            "state_at_end": {"input_age_s": live.get("input_age_s"), "loop_hz": live["loop_hz"]},
+        }
+    finally:
+        code = server.stop()
+        say(f"server stopped with status {code}")

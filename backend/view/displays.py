@@ -1,0 +1,457 @@
+"""The two live 3D displays, each its own ``viser.ViserServer`` (own port, own thread).
+
+- :class:`ParticipantDisplay` (default port 8080): the twin and the assistance
+  level alpha as a progress bar with its percentage ("participants see the
+  current level of assistance as a progress bar and a percentage"), which the
+  perception test hides (:attr:`ParticipantDisplay.show_alpha`). Nothing else.
+- :class:`ExperimenterDisplay` (default port 8081, for an iframe in the
+  experimenter's panel): the same twin plus overlays that never reach the
+  participant's browser, being on another server: arrows from the TCP for
+  a_user (blue), a_robot (green) and a_out (orange), 1 m long per m/s, and a
+  goal marker at p_goal.
+
+viser takes the next free port when the asked one is busy (and any free one for
+port 0): :attr:`Display.port` is the one actually taken. Both are fed by
+:class:`backend.view.publisher.ViewPublisher` through :meth:`Display.apply`,
+which sends one frame as one ``atomic()`` batch, and nothing at all when
+nothing changed.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+import viser
+
+from backend.view.frame import ViewFrame
+from backend.view.scene import MujocoScene, PoseWriter
+
+log = logging.getLogger(__name__)
+
+FloatArray = npt.NDArray[np.float64]
+
+DEFAULT_HOST = "127.0.0.1"
+PARTICIPANT_PORT = 8080
+EXPERIMENTER_PORT = 8081
+
+#: Arrow length per speed (m per m/s, i.e. s): 0.1 m/s draws a 10 cm arrow.
+ARROW_SCALE_S = 1.0
+#: Speeds below this (m/s) hide their arrow.
+ARROW_MIN_SPEED_M_S = 1e-6
+#: Arrow colours (RGB 0..255).
+USER_RGB = (30, 100, 255)  # blue
+ROBOT_RGB = (30, 170, 60)  # green
+OUT_RGB = (255, 140, 0)  # orange
+GOAL_RGB = (220, 40, 200)  # magenta
+_POINT_TOL_M = 1e-4  # arrows and the goal marker are re-sent when they moved more than this
+_ARROW_QUAT_TOL = 1e-4  # ... or turned more than this (quaternion component)
+_ARROW_LENGTH_TOL_M = 1e-3  # an arrow's length is re-sent when it changed more than this
+
+
+@dataclass(frozen=True)
+class CameraView:
+    """A camera in the base frame: eye ``position``, ``look_at`` (m), ``up``, ``fov_deg``."""
+
+    position: tuple[float, float, float]
+    look_at: tuple[float, float, float]
+    up: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    fov_deg: float = 50.0
+
+
+#: From behind and above the participant's seat (the participant sits behind the base
+#: looking along +x), a little to the left so that the wrist hides less of the gripper
+#: and the objects (x 0.6-0.85 m): joystick forward is still "into the screen".
+PARTICIPANT_CAMERA = CameraView(position=(-0.55, 0.30, 1.25), look_at=(0.70, 0.0, 0.05))
+#: From the participant's right, close to the TCP's workspace, so the arrows read in 3D.
+EXPERIMENTER_CAMERA = CameraView(position=(0.15, -0.80, 0.70), look_at=(0.68, 0.0, 0.22))
+
+
+def alpha_percent(alpha: float) -> float | None:
+    """``alpha`` in [0, 1] as a progress-bar value in [0, 100] (clamped); None when NaN."""
+    a = float(alpha)
+    if math.isnan(a):
+        return None
+    return min(100.0, max(0.0, a * 100.0))
+
+
+def _vectors_differ(a: FloatArray, b: FloatArray, tol: float) -> bool:
+    # "not <=" so that NaN (never sent) counts as different.
+    return not bool((np.abs(a - b) <= tol).all())
+
+
+class Display:
+    """A ``viser.ViserServer`` showing the twin; the base of both displays.
+
+    ``host``/``port`` as for viser (port 0: any free port); ``label`` is shown at the
+    top of the GUI panel; ``model`` the MuJoCo model to draw first.
+    """
+
+    def __init__(
+        self,
+        model: object,
+        *,
+        host: str,
+        port: int,
+        label: str,
+        camera: CameraView,
+        fast_poses: bool = True,
+    ) -> None:
+        self.label = label
+        self.requested_port = port
+        self.server = viser.ViserServer(host=host, port=port, label=label, verbose=False)
+        self.port = int(self.server.get_port())
+        self.host = host
+        if port not in (0, self.port):
+            log.warning("%s: port %d was busy, took %d instead", label, port, self.port)
+        log.info("%s: 3D view at http://%s:%d", label, host, self.port)
+        self._stopped = False
+        try:
+            self.server.gui.configure_theme(show_logo=False, show_share_button=False)
+            self.set_camera(camera)
+            self.scene = MujocoScene(self.server, model, fast_poses=fast_poses)
+            with self.server.atomic():
+                self._build()
+        except BaseException:
+            self.stop()  # no server thread outlives a failed construction
+            raise
+
+    @property
+    def url(self) -> str:
+        """The page's address (http)."""
+        return f"http://{self.host}:{self.port}"
+
+    def set_camera(self, camera: CameraView) -> None:
+        """Set the view new clients start from (and "Reset View" returns to)."""
+        initial = self.server.initial_camera
+        initial.position = camera.position
+        initial.look_at = camera.look_at
+        initial.up = camera.up
+        initial.fov = math.radians(camera.fov_deg)
+
+    def apply(self, frame: ViewFrame) -> bool:
+        """Show ``frame``: one ``atomic()`` batch, or nothing when nothing changed.
+
+        Returns whether anything was sent. Call from one thread (the publisher's).
+        """
+        scene = self.scene
+        if frame.model is not scene.model:
+            scene.rebuild(frame.model)
+        bodies = scene.changed_bodies(frame.xpos, frame.xquat)
+        extras = self._pending(frame)
+        if not bodies.size and not extras:
+            return False
+        with self.server.atomic():
+            if bodies.size:
+                scene.write_poses(bodies)
+            if extras:
+                self._send(frame)
+        return True
+
+    def _build(self) -> None:
+        """Add the display's own elements (GUI, overlays); called once, in ``__init__``."""
+
+    def _pending(self, frame: ViewFrame) -> bool:
+        """Whether the display's own elements (GUI, overlays) need an update for ``frame``."""
+        return False
+
+    def _send(self, frame: ViewFrame) -> None:
+        """Update the display's own elements for ``frame`` (inside ``atomic()``)."""
+
+    def stop(self) -> None:
+        """Stop the server (idempotent); clients see it disconnect."""
+        if self._stopped:
+            return
+        self._stopped = True
+        self.server.stop()
+
+    def __enter__(self) -> Display:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+class ParticipantDisplay(Display):
+    """The participant's screen: the twin and the assistance level (bar + percentage).
+
+    Thread-safe for :attr:`show_alpha` and :meth:`set_alpha`; frames come from the
+    publisher's thread.
+    """
+
+    def __init__(
+        self,
+        model: object,
+        *,
+        host: str = DEFAULT_HOST,
+        port: int = PARTICIPANT_PORT,
+        label: str = "SoA Lab",
+        camera: CameraView = PARTICIPANT_CAMERA,
+        show_alpha: bool = True,
+        fast_poses: bool = True,
+    ) -> None:
+        self._lock = threading.Lock()
+        self._show_alpha = bool(show_alpha)
+        self._alpha = math.nan
+        self._shown_visible = self._show_alpha
+        self._shown_value = 0.0
+        self._shown_text = self._text(None)
+        super().__init__(
+            model, host=host, port=port, label=label, camera=camera, fast_poses=fast_poses
+        )
+
+    def _build(self) -> None:
+        gui = self.server.gui
+        self.alpha_text = gui.add_markdown(self._shown_text, visible=self._shown_visible)
+        self.alpha_bar = gui.add_progress_bar(self._shown_value, visible=self._shown_visible)
+
+    @staticmethod
+    def _text(percent: float | None) -> str:
+        return "Assistance: **–**" if percent is None else f"Assistance: **{percent:.0f} %**"
+
+    @property
+    def alpha(self) -> float:
+        """The alpha last given (NaN before any)."""
+        return self._alpha
+
+    @property
+    def show_alpha(self) -> bool:
+        """Whether the participant sees the assistance level (False in the perception test).
+
+        While a publisher runs, each frame's ``show_alpha`` sets it.
+        """
+        return self._show_alpha
+
+    @show_alpha.setter
+    def show_alpha(self, show: bool) -> None:
+        with self._lock:
+            self._show_alpha = bool(show)
+            self._refresh_locked()
+
+    def set_alpha(self, alpha: float) -> None:
+        """Show assistance level ``alpha`` in [0, 1] (clamped; NaN shows a dash)."""
+        with self._lock:
+            self._alpha = float(alpha)
+            self._refresh_locked()
+
+    def _target_locked(self) -> tuple[bool, float, str]:
+        """What the browser should have: visibility, bar value (0..100) and text.
+
+        While hidden the browser is sent no alpha at all: bar 0, no number.
+        """
+        if not self._show_alpha:
+            return False, 0.0, self._text(None)
+        percent = alpha_percent(self._alpha)
+        return True, 0.0 if percent is None else percent, self._text(percent)
+
+    def _stale_locked(self) -> bool:
+        return self._target_locked() != (
+            self._shown_visible,
+            self._shown_value,
+            self._shown_text,
+        )
+
+    def _refresh_locked(self) -> None:
+        if not self._stale_locked():
+            return
+        visible, value, text = self._target_locked()
+        with self.server.atomic():
+            if value != self._shown_value:
+                self.alpha_bar.value = value  # type: ignore[misc]  # (viser's typing)
+                self._shown_value = value
+            if text != self._shown_text:
+                self.alpha_text.content = text
+                self._shown_text = text
+            if visible != self._shown_visible:
+                self.alpha_bar.visible = visible
+                self.alpha_text.visible = visible
+                self._shown_visible = visible
+
+    def _pending(self, frame: ViewFrame) -> bool:
+        with self._lock:
+            self._alpha = float(frame.alpha)
+            self._show_alpha = bool(frame.show_alpha)
+            return self._stale_locked()
+
+    def _send(self, frame: ViewFrame) -> None:
+        with self._lock:
+            self._refresh_locked()
+
+
+class ExperimenterDisplay(Display):
+    """The experimenter's view: the twin plus the command arrows and the goal marker.
+
+    ``arrow_scale_s`` is the arrow length per speed (m per m/s).
+    """
+
+    def __init__(
+        self,
+        model: object,
+        *,
+        host: str = DEFAULT_HOST,
+        port: int = EXPERIMENTER_PORT,
+        label: str = "SoA Lab: experimenter view",
+        camera: CameraView = EXPERIMENTER_CAMERA,
+        arrow_scale_s: float = ARROW_SCALE_S,
+        fast_poses: bool = True,
+    ) -> None:
+        if not arrow_scale_s > 0:
+            raise ValueError(f"arrow_scale_s must be positive, got {arrow_scale_s!r}")
+        self.arrow_scale_s = float(arrow_scale_s)
+        self._arrow_state = {name: _Arrow() for name in ("a_user", "a_robot", "a_out")}
+        self._dirty: list[str] = []
+        self._goal_sent = np.full(3, np.nan)
+        self._goal_dirty = False
+        self._alpha_label = "alpha: –"
+        self._alpha_dirty = False
+        super().__init__(
+            model, host=host, port=port, label=label, camera=camera, fast_poses=fast_poses
+        )
+
+    def _build(self) -> None:
+        s = self.server.scene
+        # Each arrow is drawn along its node's +x, length L: the node stands at the TCP,
+        # turned towards the vector, so that most frames only move and turn it (the
+        # cheap pose messages) and its geometry is re-sent only when L changes.
+        self._writer = PoseWriter(s, fast=self.scene.fast_poses)
+        self.arrows: dict[str, viser.ArrowsHandle] = {
+            name: s.add_arrows(
+                f"/overlay/{name}",
+                points=np.zeros((1, 2, 3), dtype=np.float32),
+                colors=rgb,
+                shaft_radius=radius,
+                head_radius=2.5 * radius,
+                head_length=0.025,
+                visible=False,
+            )
+            for name, rgb, radius in (
+                ("a_user", USER_RGB, 0.005),
+                ("a_robot", ROBOT_RGB, 0.005),
+                ("a_out", OUT_RGB, 0.007),  # thicker: it shows where user and robot agree
+            )
+        }
+        self.goal_marker = s.add_icosphere(
+            "/overlay/p_goal",
+            radius=0.008,
+            color=GOAL_RGB,
+            opacity=0.75,
+            cast_shadow=False,
+            visible=False,
+        )
+        gui = self.server.gui
+        gui.add_markdown(
+            f"**Arrows from the TCP** ({self.arrow_scale_s:g} m per m/s): blue a_user, "
+            "green a_robot, orange a_out. Magenta sphere: p_goal."
+        )
+        self.alpha_text = gui.add_markdown(self._alpha_label)
+
+    def _pending(self, frame: ViewFrame) -> bool:
+        dirty = self._dirty
+        dirty.clear()
+        p_tcp = frame.p_tcp.tolist()
+        for name, v in (
+            ("a_user", frame.a_user),
+            ("a_robot", frame.a_robot),
+            ("a_out", frame.a_out),
+        ):
+            if self._arrow_state[name].target(p_tcp, v.tolist(), self.arrow_scale_s):
+                dirty.append(name)
+        goal = frame.p_goal
+        finite = bool(np.isfinite(goal).all())
+        self._goal_dirty = finite != self.goal_marker.visible or (
+            finite and _vectors_differ(goal, self._goal_sent, _POINT_TOL_M)
+        )
+        a = frame.alpha
+        label = "alpha: –" if math.isnan(a) else f"alpha: **{a:.2f}**"
+        self._alpha_dirty = label != self._alpha_label
+        self._alpha_label = label
+        return bool(dirty) or self._goal_dirty or self._alpha_dirty
+
+    def _send(self, frame: ViewFrame) -> None:
+        for name in self._dirty:
+            self._arrow_state[name].send(self.arrows[name], self._writer)
+        if self._goal_dirty:
+            goal = frame.p_goal
+            finite = bool(np.isfinite(goal).all())
+            if finite and _vectors_differ(goal, self._goal_sent, _POINT_TOL_M):
+                self.goal_marker.position = goal
+                self._goal_sent[:] = goal
+            if self.goal_marker.visible != finite:
+                self.goal_marker.visible = finite
+        if self._alpha_dirty:
+            self.alpha_text.content = self._alpha_label
+
+
+_NAN3 = (math.nan, math.nan, math.nan)
+_NAN4 = (math.nan, math.nan, math.nan, math.nan)
+
+
+def _differ(a: tuple[float, ...], b: tuple[float, ...], tol: float) -> bool:
+    # "not <=" so that NaN (never sent) counts as different.
+    return any(not abs(x - y) <= tol for x, y in zip(a, b, strict=True))
+
+
+class _Arrow:
+    """One overlay arrow: where it should be (from the frame) and what was sent.
+
+    The arrow is drawn from its node's origin along its +x, ``length`` m long; the
+    node is placed at the TCP and turned so that +x points along the vector.
+    """
+
+    def __init__(self) -> None:
+        self.visible = False
+        self.position: tuple[float, ...] = _NAN3
+        self.wxyz: tuple[float, ...] = _NAN4
+        self.length = math.nan
+        self.sent_visible = False
+        self.sent_position: tuple[float, ...] = _NAN3
+        self.sent_wxyz: tuple[float, ...] = _NAN4
+        self.sent_length = math.nan
+
+    def target(self, p_tcp: list[float], v: list[float], scale_s: float) -> bool:
+        """Set the target for TCP ``p_tcp`` (m) and vector ``v`` (m/s); True if it changed."""
+        vx, vy, vz = v
+        speed = math.sqrt(vx * vx + vy * vy + vz * vz)
+        self.visible = math.isfinite(speed) and speed >= ARROW_MIN_SPEED_M_S
+        self.visible = self.visible and all(math.isfinite(c) for c in p_tcp)
+        if self.visible:
+            ux, uy, uz = vx / speed, vy / speed, vz / speed
+            # The shortest rotation taking +x to u: (1 + ux, x cross u), normalized.
+            w = 1.0 + ux
+            if w < 1e-9:  # u = -x: half a turn about z
+                self.wxyz = (0.0, 0.0, 0.0, 1.0)
+            else:
+                n = math.sqrt(w * w + uy * uy + uz * uz)
+                self.wxyz = (w / n, 0.0, -uz / n, uy / n)
+            self.position = tuple(p_tcp)
+            self.length = speed * scale_s
+        return self.visible != self.sent_visible or (
+            self.visible
+            and (
+                _differ(self.position, self.sent_position, _POINT_TOL_M)
+                or _differ(self.wxyz, self.sent_wxyz, _ARROW_QUAT_TOL)
+                or not abs(self.length - self.sent_length) <= _ARROW_LENGTH_TOL_M
+            )
+        )
+
+    def send(self, handle: viser.ArrowsHandle, writer: PoseWriter) -> None:
+        """Send what changed of the target to ``handle`` (inside ``atomic()``)."""
+        if self.visible:
+            if _differ(self.position, self.sent_position, _POINT_TOL_M):
+                writer.position(handle, self.position)
+                self.sent_position = self.position
+            if _differ(self.wxyz, self.sent_wxyz, _ARROW_QUAT_TOL):
+                writer.orientation(handle, self.wxyz)
+                self.sent_wxyz = self.wxyz
+            if not abs(self.length - self.sent_length) <= _ARROW_LENGTH_TOL_M:
+                points = np.zeros((1, 2, 3), dtype=np.float32)
+                points[0, 1, 0] = self.length
+                handle.points = points
+                self.sent_length = self.length
+        if self.visible != self.sent_visible:
+            handle.visible = self.visible
+            self.sent_visible = self.visible

@@ -1,0 +1,89 @@
+"""One snapshot of what the 3D views show, taken off the control thread."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import mujoco
+import numpy as np
+import numpy.typing as npt
+
+from backend.control.sample import Sample
+
+FloatArray = npt.NDArray[np.float64]
+
+_ZERO3 = np.zeros(3)
+_ZERO3.flags.writeable = False
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class ViewFrame:
+    """What both displays show at one instant; every vector in the base frame.
+
+    ``model`` is the compiled MuJoCo model the poses belong to (a new object means
+    a new task: the displays rebuild). ``xpos`` (nbody, 3) in m and ``xquat``
+    (nbody, 4) as (w, x, y, z) are the bodies' world poses. ``alpha`` is the
+    assistance level in [0, 1] (NaN when unknown); ``show_alpha`` whether the
+    participant sees it. ``p_tcp`` and ``p_goal`` (3,) in m; ``a_user``,
+    ``a_robot`` and ``a_out`` (3,) TCP velocities in m/s (the experimenter's
+    arrows). Treat the arrays as read-only.
+    """
+
+    model: Any  # mujoco.MjModel (untyped module)
+    xpos: FloatArray
+    xquat: FloatArray
+    alpha: float
+    show_alpha: bool
+    p_tcp: FloatArray
+    p_goal: FloatArray
+    a_user: FloatArray
+    a_robot: FloatArray
+    a_out: FloatArray
+
+
+def frame_from_twin(
+    twin: Any, sample: Sample | None, p_goal: npt.ArrayLike | None, show_alpha: bool
+) -> ViewFrame:
+    """A :class:`ViewFrame` of a ``sim.twin.Twin`` now, with the control tick ``sample``.
+
+    Safe to call from any thread: it only reads. The model is taken from the data
+    object itself (``data.model``), so the pair is consistent even if the twin
+    switches task meanwhile. The poses are copies; since the control thread may be
+    inside a physics step while they are copied, a frame can mix poses up to one
+    timestep (2 ms) apart, which no one can see. Without a sample (no tick yet)
+    alpha is NaN, the TCP is the twin's and the arrows are zero. ``p_goal`` None
+    means no goal (NaN: the marker is hidden).
+    """
+    data: mujoco.MjData = twin.data
+    model = data.model
+    xpos = data.xpos.copy()
+    xquat = data.xquat.copy()
+    goal = np.full(3, math.nan) if p_goal is None else np.array(p_goal, dtype=float).reshape(3)
+    if sample is None:
+        return ViewFrame(
+            model=model,
+            xpos=xpos,
+            xquat=xquat,
+            alpha=math.nan,
+            show_alpha=bool(show_alpha),
+            p_tcp=twin.tcp_position(),
+            p_goal=goal,
+            a_user=_ZERO3,
+            a_robot=_ZERO3,
+            a_out=_ZERO3,
+        )
+    # The sample's arrays are never mutated (the loop replaces samples), so no copies.
+    return ViewFrame(
+        model=model,
+        xpos=xpos,
+        xquat=xquat,
+        alpha=float(sample.alpha),
+        show_alpha=bool(show_alpha),
+        p_tcp=sample.p_tcp,
+        p_goal=goal,
+        a_user=sample.a_user,
+        a_robot=sample.a_robot,
+        a_out=sample.a_out,
+    )
