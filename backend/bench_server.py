@@ -188,11 +188,10 @@ def bench_serve(
                 trial = api.post("/api/trials", json={"task": "cylinder", "goal": "far"})
                 trial.raise_for_status()
                 trial_id = trial.json()["id"]
-                time.sleep(2.0)  # let the first ticks after the reset settle out of the window
-                api.get("/api/loop-stats")
+                time.sleep(2.0)  # start-up and the trial's scene reset stay out of the window
+                api.post("/api/loop-stats/reset").raise_for_status()
                 say(f"trial {trial_id} running for {seconds:g} s, driven from the panel")
                 t0 = time.monotonic()
-                ticks0 = api.get("/api/loop-stats").json()["loop"]["ticks_total"]
                 time.sleep(seconds)
                 stats = api.get("/api/loop-stats").json()
                 elapsed = time.monotonic() - t0
@@ -205,12 +204,9 @@ def bench_serve(
                     time.sleep(0.1)
                 sent = panel.evaluate("window.soaDriver.sent")
             browser.close()
-        loop = stats["loop"]
-        ticks_in_window = loop["ticks_total"] - ticks0
         return {
             "seconds": elapsed,
-            "loop": loop,
-            "ticks_during_measure": ticks_in_window,
+            "loop": stats["loop"],
             "view": stats["view"],
             "writer": stats["writer"],
             "trial": {

@@ -75,6 +75,13 @@ def loop_stats(rt: RuntimeDep) -> dict[str, Any]:
     }
 
 
+@router.post("/loop-stats/reset")
+def reset_loop_stats(rt: RuntimeDep) -> dict[str, bool]:
+    """Start a new measurement window for the loop timing figures."""
+    rt.service.reset_loop_health()
+    return {"reset": True}
+
+
 @router.get("/tasks")
 def tasks() -> dict[str, Any]:
     """The tasks and their goal poses."""

@@ -165,6 +165,8 @@ class ControlService:
         #: Receipt-to-use latency of each new input (s): its age at the first tick using it.
         self.input_latency_s: deque[float] = deque(maxlen=30_000)
         self._last_t_read = math.nan
+        self._missed_at_reset = 0
+        self._ticks_at_reset = 0
         self.loop = ControlLoop(
             robot,
             self._gate,
@@ -458,6 +460,18 @@ class ControlService:
 
     # --- what the panel shows ------------------------------------------------------------
 
+    def reset_loop_health(self) -> None:
+        """Start a new measurement window for ``loop_health`` (counters from now on)."""
+        self.submit(self._clear_health)
+
+    def _clear_health(self) -> None:
+        stats = self.run_stats
+        for series in (stats.tick_starts, stats.lateness, stats.compute_ns):
+            series.clear()
+        self._missed_at_reset = stats.missed_ticks
+        self._ticks_at_reset = stats.ticks
+        self.input_latency_s.clear()
+
     def loop_health(self) -> dict[str, Any]:
         """Timing of the loop over its newest minute: period jitter, lateness, input latency.
 
@@ -484,6 +498,8 @@ class ControlService:
             "window_ticks": int(starts.size),
             "ticks_total": self.run_stats.ticks,
             "missed_ticks_total": self.run_stats.missed_ticks,
+            "ticks_since_reset": self.run_stats.ticks - self._ticks_at_reset,
+            "missed_ticks_since_reset": self.run_stats.missed_ticks - self._missed_at_reset,
             "period_jitter_ms": pct(jitter),
             "lateness_ms": pct(lateness),
             "tick_compute_us": pct(compute),
