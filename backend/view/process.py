@@ -66,6 +66,9 @@ class _Loop(Protocol):
     """What the view reads of ``backend.control.loop.ControlLoop``."""
 
     @property
+    def latest(self) -> Sample | None: ...
+
+    @property
     def p_goal(self) -> Any: ...
 
     @property

@@ -18,50 +18,22 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Callable
-from typing import Any, Protocol
+from typing import Any
 
-from backend.control.sample import Sample
 from backend.view.displays import DEFAULT_HOST, ExperimenterDisplay, ParticipantDisplay
 from backend.view.frame import ViewFrame, frame_from_twin
-from backend.view.process import ViewProcess, ViewStartError
+from backend.view.process import (  # one definition of each
+    ViewProcess,
+    ViewStartError,
+    _Loop,
+    _Service,
+    _ViewSettings,
+)
 from backend.view.publisher import ViewPublisher
 
 __all__ = ["InProcessViewService", "TwinFrameSource", "ViewService", "ViewStartError"]
 
 log = logging.getLogger(__name__)
-
-
-class _Loop(Protocol):
-    """What the view reads of ``backend.control.loop.ControlLoop``."""
-
-    @property
-    def latest(self) -> Sample | None: ...
-
-    @property
-    def p_goal(self) -> Any: ...
-
-
-class _Service(Protocol):
-    """What the view needs of ``backend.control.service.ControlService``."""
-
-    @property
-    def robot(self) -> Any: ...  # a TwinRobot: its ``twin`` is what the view draws
-
-    @property
-    def loop(self) -> _Loop: ...
-
-
-class _ViewSettings(Protocol):
-    """What the view needs of ``backend.config.Settings``."""
-
-    @property
-    def viser_port(self) -> int: ...
-
-    @property
-    def viser_experimenter_port(self) -> int: ...
-
-    @property
-    def view_rate_hz(self) -> float: ...
 
 
 class TwinFrameSource:

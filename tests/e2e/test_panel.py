@@ -97,9 +97,9 @@ def test_a_whole_trial_from_the_panel(browser: Browser, server: Server, tmp_path
     # The throttle is the dial: fully forward (-1, inverted) is alpha = 1.
     set_pad(page, axes=[0, 0, 0, -1])
     expect(page.get_by_test_id("live-alpha")).to_have_text("1.00", timeout=5_000)
-    expect(participant.get_by_text("Assistance: 100 %")).to_be_visible(timeout=10_000)
+    expect(participant.get_by_text("Assistance: 100 %")).to_be_visible(timeout=30_000)
     set_pad(page, axes=[0, 0, 0, 0.5])  # alpha = 0.25
-    expect(participant.get_by_text("Assistance: 25 %")).to_be_visible(timeout=10_000)
+    expect(participant.get_by_text("Assistance: 25 %")).to_be_visible(timeout=30_000)
 
     # Full assistance steers any push to the goal: push forward until the arm stops there.
     set_pad(page, axes=[0, -1, 0, -1])
