@@ -531,6 +531,7 @@ class ControlService:
             "alpha": self.loop.alpha,
         }
         if s is not None:
+            goal_distance = float(np.linalg.norm(self.loop.p_goal - s.p_tcp))
             out.update(
                 t=s.t,
                 alpha=s.alpha,
@@ -547,10 +548,8 @@ class ControlService:
                 goal_limited=s.goal_limited,
                 grasp_phase=s.grasp_phase,
                 gripper_opening_m=s.gripper_opening,
-                goal_distance_m=float(np.linalg.norm(self.loop.p_goal - s.p_tcp)),
-                at_goal=bool(
-                    np.linalg.norm(self.loop.p_goal - s.p_tcp) <= self.loop.config.goal_tol
-                ),
+                goal_distance_m=goal_distance,
+                at_goal=goal_distance <= self.loop.config.goal_tol,
             )
         return out
 
