@@ -30,17 +30,12 @@ from backend.control.scripted_trial import run_scripted_trial
 from backend.inputs.scripted import DialPolicy, ParticipantProfile, ScriptedParticipant
 from backend.robots.base import FloatArray
 from backend.robots.twin import TwinRobot
+from backend.stats import percentiles
 from backend.storage.recorder import MemoryRecorder
 from sim.tasks import START_TCP_POSITION, goal_position
 from sim.twin import Twin
 
 log = logging.getLogger(__name__)
-
-
-def percentiles(values: npt.ArrayLike, *qs: float) -> dict[str, float]:
-    """``{"p50": ..., "p99": ...}`` of ``values`` for each percentile in ``qs``; NaN when empty."""
-    arr = np.asarray(values, dtype=float)
-    return {f"p{q:g}": float(np.percentile(arr, q)) if arr.size else math.nan for q in qs}
 
 
 class ProfiledTwinRobot(TwinRobot):
@@ -168,9 +163,7 @@ def _loop_figures(
     floor_ns: list[int],
     legs: int,
 ) -> dict[str, Any]:
-    period = 1.0 / rate_hz
     starts = np.asarray(stats.tick_starts)
-    jitter_ms = np.abs(np.diff(starts) - period) * 1e3 if starts.size > 1 else np.zeros(0)
     span = float(starts[-1] - starts[0]) if starts.size > 1 else math.nan
     compute_us = np.asarray(stats.compute_ns) / 1e3
     decide_us = np.asarray(timings["decide"]) / 1e3
@@ -181,8 +174,10 @@ def _loop_figures(
     floor_p50 = float(np.percentile(np.asarray(floor_ns) / 1e3, 50))
     tick_p50 = float(np.percentile(compute_us, 50))
 
-    def both(values: npt.ArrayLike) -> dict[str, float]:
+    def both(values: npt.ArrayLike) -> dict[str, float | None]:
         return percentiles(values, 50, 99)
+
+    timing = stats.timing_figures(1.0 / rate_hz)
 
     return {
         "rate_hz_target": rate_hz,
@@ -190,13 +185,10 @@ def _loop_figures(
         "seconds": span,
         "ticks": stats.ticks,
         "missed_ticks": stats.missed_ticks,
-        "period_jitter_ms": {**percentiles(jitter_ms, 50, 99), "max": float(jitter_ms.max())},
-        "lateness_ms": {
-            **percentiles(np.asarray(stats.lateness) * 1e3, 50, 99),
-            "max": float(max(stats.lateness) * 1e3),
-        },
+        "period_jitter_ms": timing["period_jitter_ms"],
+        "lateness_ms": timing["lateness_ms"],
         "tick_compute_us": {
-            **both(compute_us),
+            **timing["tick_compute_us"],
             "split": {
                 "physics": both(physics_us),
                 "ik": both(ik_us),

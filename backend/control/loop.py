@@ -40,6 +40,7 @@ from backend.control.sample import Sample
 from backend.inputs.joystick import DEFAULT_DEADZONE, joystick_to_velocity3
 from backend.inputs.state import InputSource
 from backend.robots.base import Robot
+from backend.stats import percentiles
 from backend.storage.recorder import Recorder
 from sim.tasks import WORKSPACE_MAX, WORKSPACE_MIN
 
@@ -210,6 +211,23 @@ class RunStats:
     lateness: MutableSequence[float] = field(default_factory=list)
     #: Compute time of each tick (ns).
     compute_ns: MutableSequence[int] = field(default_factory=list)
+
+    def timing_figures(self, period_s: float) -> dict[str, dict[str, float | None]]:
+        """p50, p99 and max of period jitter (ms), lateness (ms) and tick compute (us).
+
+        Period jitter is each tick's start-to-start interval minus ``period_s``, in
+        absolute value. Safe to call from another thread while the loop runs (the
+        series are copied first).
+        """
+        starts = np.array(list(self.tick_starts))
+        jitter_ms = np.abs(np.diff(starts) - period_s) * 1e3 if starts.size > 1 else np.zeros(0)
+        return {
+            "period_jitter_ms": percentiles(jitter_ms, 50, 99, with_max=True),
+            "lateness_ms": percentiles(np.array(list(self.lateness)) * 1e3, 50, 99, with_max=True),
+            "tick_compute_us": percentiles(
+                np.array(list(self.compute_ns)) / 1e3, 50, 99, with_max=True
+            ),
+        }
 
     @classmethod
     def bounded(cls, n: int) -> RunStats:

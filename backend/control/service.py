@@ -37,6 +37,7 @@ from backend.control.sample import Sample
 from backend.inputs.hub import InputHub
 from backend.inputs.state import InputSource, InputState
 from backend.robots.base import Robot
+from backend.stats import percentiles
 from backend.storage.recorder import NullRecorder, Recorder
 from sim.tasks import TASK_NAMES, goal_names, goal_position
 
@@ -477,33 +478,17 @@ class ControlService:
 
         Read from another thread while the loop appends; the copies are taken first.
         """
-        period = self.loop.config.period_s
-        starts = np.array(list(self.run_stats.tick_starts))
-        lateness = np.array(list(self.run_stats.lateness)) * 1e3
-        compute = np.array(list(self.run_stats.compute_ns)) / 1e3
-        latency = np.array(list(self.input_latency_s)) * 1e3
-        jitter = np.abs(np.diff(starts) - period) * 1e3 if starts.size > 1 else np.zeros(0)
-
-        def pct(values: np.ndarray) -> dict[str, float | None]:
-            if values.size == 0:
-                return {"p50": None, "p99": None, "max": None}
-            return {
-                "p50": float(np.percentile(values, 50)),
-                "p99": float(np.percentile(values, 99)),
-                "max": float(values.max()),
-            }
-
+        stats = self.run_stats
+        latency_ms = np.array(list(self.input_latency_s)) * 1e3
         return {
             "rate_hz_target": self.loop.config.rate_hz,
-            "window_ticks": int(starts.size),
+            "window_ticks": len(stats.tick_starts),
             "ticks_total": self.run_stats.ticks,
             "missed_ticks_total": self.run_stats.missed_ticks,
             "ticks_since_reset": self.run_stats.ticks - self._ticks_at_reset,
             "missed_ticks_since_reset": self.run_stats.missed_ticks - self._missed_at_reset,
-            "period_jitter_ms": pct(jitter),
-            "lateness_ms": pct(lateness),
-            "tick_compute_us": pct(compute),
-            "input_receipt_to_use_ms": pct(latency),
+            **stats.timing_figures(self.loop.config.period_s),
+            "input_receipt_to_use_ms": percentiles(latency_ms, 50, 99, with_max=True),
         }
 
     def snapshot(self) -> dict[str, Any]:

@@ -32,6 +32,7 @@ import numpy as np
 from sqlalchemy import delete
 
 from backend.control.sample import Sample
+from backend.stats import percentiles
 from backend.storage.db import make_engine, upgrade
 from backend.storage.export import export_study
 from backend.storage.models import SAMPLE_COLUMNS, Trial
@@ -51,11 +52,6 @@ def _say(progress: Progress | None, msg: str) -> None:
     log.info("%s", msg)
     if progress is not None:
         progress(msg)
-
-
-def _percentiles(values: list[float], *qs: float) -> dict[str, float]:
-    arr = np.asarray(values, dtype=float)
-    return {f"p{q:g}": float(np.percentile(arr, q)) if arr.size else math.nan for q in qs}
 
 
 def _base_trial_columns(m: int, seed: int) -> dict[str, np.ndarray]:
@@ -441,10 +437,11 @@ def bench_writer(
             "batches": stats.batches,
             "failed_attempts": stats.failed_attempts,
             "append_us": {
-                k: v / 1e3 for k, v in _percentiles([float(x) for x in append_ns], 50, 99).items()
+                k: None if v is None else v / 1e3
+                for k, v in percentiles([float(x) for x in append_ns], 50, 99).items()
             }
             | {"max": max(append_ns) / 1e3},
-            "commit_lag_ms": _percentiles(lags, 50, 99) | {"max": stats.max_commit_lag_ms},
+            "commit_lag_ms": percentiles(lags, 50, 99) | {"max": stats.max_commit_lag_ms},
         }
 
         # Phase 2: flat out.
@@ -480,7 +477,7 @@ def bench_writer(
             "samples_per_s": rate,
             "x_rate_hz": rate / rate_hz,
             "batches": stats.batches,
-            "commit_lag_ms": _percentiles(lags, 50, 99) | {"max": stats.max_commit_lag_ms},
+            "commit_lag_ms": percentiles(lags, 50, 99) | {"max": stats.max_commit_lag_ms},
         }
         _say(progress, f"  {rate:,.0f} samples/s committed = {rate / rate_hz:.0f}x {rate_hz:g} Hz")
         return figures
