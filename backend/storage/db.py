@@ -20,6 +20,7 @@ import json
 import logging
 import math
 import os
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -159,24 +160,51 @@ def upgrade(engine_or_url: Engine | str | URL, revision: str = "head") -> None:
     """Migrate the database to ``revision`` (default: the newest), in this process."""
     engine = engine_or_url if isinstance(engine_or_url, Engine) else make_engine(engine_or_url)
     try:
-        cfg = alembic_config()
-        with engine.begin() as conn:
-            cfg.attributes["connection"] = conn
-            command.upgrade(cfg, revision)
+        _migrate(engine, lambda cfg: command.upgrade(cfg, revision))
         log.info("database %s at revision %s", engine.url.render_as_string(), revision)
     finally:
         if engine is not engine_or_url:
             engine.dispose()
 
 
+def _migrate(engine: Engine, run: Callable[[Config], None]) -> None:
+    """Run a migration command in one transaction.
+
+    On SQLite, rebuilding a table (Alembic's batch mode, needed to add a
+    foreign key) would cascade deletes through the foreign keys: enforcement
+    is switched off for the migration (outside the transaction, where SQLite
+    honours it), the transaction is begun explicitly so the DDL is atomic, and
+    ``PRAGMA foreign_key_check`` must find nothing before it commits.
+    """
+    cfg = alembic_config()
+    if engine.dialect.name != "sqlite":
+        with engine.begin() as conn:
+            cfg.attributes["connection"] = conn
+            run(cfg)
+        return
+    with engine.connect() as conn:
+        conn.exec_driver_sql("PRAGMA foreign_keys=OFF")
+        try:
+            conn.exec_driver_sql("BEGIN IMMEDIATE")
+            cfg.attributes["connection"] = conn
+            run(cfg)
+            broken = conn.exec_driver_sql("PRAGMA foreign_key_check").fetchall()
+            if broken:
+                raise RuntimeError(f"migration left broken foreign keys: {broken[:5]}")
+            conn.commit()
+        except BaseException:
+            conn.rollback()
+            raise
+        finally:
+            conn.exec_driver_sql("PRAGMA foreign_keys=ON")
+            conn.commit()
+
+
 def downgrade(engine_or_url: Engine | str | URL, revision: str = "base") -> None:
     """Migrate the database down to ``revision`` (default: empty), in this process."""
     engine = engine_or_url if isinstance(engine_or_url, Engine) else make_engine(engine_or_url)
     try:
-        cfg = alembic_config()
-        with engine.begin() as conn:
-            cfg.attributes["connection"] = conn
-            command.downgrade(cfg, revision)
+        _migrate(engine, lambda cfg: command.downgrade(cfg, revision))
     finally:
         if engine is not engine_or_url:
             engine.dispose()

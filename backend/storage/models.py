@@ -30,6 +30,7 @@ from typing import Any, Final
 
 from sqlalchemy import (
     JSON,
+    BigInteger,
     Boolean,
     CheckConstraint,
     DateTime,
@@ -38,13 +39,16 @@ from sqlalchemy import (
     Index,
     Integer,
     String,
+    Text,
     TypeDecorator,
+    UniqueConstraint,
 )
 from sqlalchemy.dialects import postgresql
 from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
 TRIAL_STATUSES: Final = ("running", "ok", "aborted", "interrupted")
+SESSION_STATUSES: Final = ("active", "completed")
 ALPHA_MODES: Final = ("fixed", "dial")
 
 #: Event kinds the backend emits; ``events.kind`` is free text so new kinds need no migration.
@@ -59,6 +63,12 @@ EVENT_KINDS: Final = (
     "input_rejected",
     "trial_start",
     "trial_end",
+    # The study runner (``session_id`` set): every step action, deviations included.
+    "session_start",
+    "step_action",
+    "deviation",
+    "tablet_paired",
+    "survey_saved",
 )
 
 
@@ -106,9 +116,11 @@ class Trial(Base):
     """One trial: what was asked (task, goal, alpha) and what happened (outcome, metrics).
 
     The metrics are computed by ``repository.finish_trial`` from the trial's
-    samples and stay NULL while the trial runs. ``session_id``, ``phase`` and
-    ``step`` are placeholders for the study protocol (participants, sessions,
-    plans); its migration will add the tables and the foreign key.
+    samples and stay NULL while the trial runs. A trial run by the study
+    runner names its session, the plan's ``phase`` and ``step`` (the step id),
+    the perception round, its position in the pair and the round's delta, the
+    attempt at that step, and what the experimenter confirmed; a trial
+    started by hand from the panel has them NULL.
     """
 
     __tablename__ = "trials"
@@ -131,9 +143,17 @@ class Trial(Base):
     control_rate_hz: Mapped[float] = mapped_column(Double)
     robot: Mapped[str] = mapped_column(String(64))
     settings: Mapped[dict[str, Any]] = mapped_column(JSONType)
-    session_id: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    session_id: Mapped[int | None] = mapped_column(
+        Integer, ForeignKey("sessions.id", name="fk_trials_session_id"), nullable=True
+    )
     phase: Mapped[str | None] = mapped_column(String(64), nullable=True)
     step: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    round: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    pair_position: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    delta: Mapped[float | None] = mapped_column(Double, nullable=True)
+    alpha_shown: Mapped[bool | None] = mapped_column(Boolean, nullable=True)
+    data_collection: Mapped[bool | None] = mapped_column(Boolean, nullable=True)
+    attempt: Mapped[int | None] = mapped_column(Integer, nullable=True)
     # What happened.
     started_at: Mapped[dt.datetime] = mapped_column(UTCDateTime)
     ended_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime, nullable=True)
@@ -146,6 +166,9 @@ class Trial(Base):
     alpha_changes: Mapped[int | None] = mapped_column(Integer, nullable=True)
     theta_d_mean_rad: Mapped[float | None] = mapped_column(Double, nullable=True)
     samples_count: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    # What the experimenter confirmed (study trials): the success they accepted for the
+    # step (NULL: not confirmed, e.g. re-run after an interruption).
+    success_confirmed: Mapped[bool | None] = mapped_column(Boolean, nullable=True)
 
 
 def _f() -> Mapped[float]:
@@ -229,6 +252,7 @@ class Event(Base):
     """Something that happened at one instant: a button, an alpha change, an e-stop ...
 
     ``trial_id`` is NULL for events outside any trial (e.g. lease changes);
+    ``session_id`` is set for the study runner's events (step actions, deviations);
     ``t`` is the loop time (s) when the event came from the loop, else NULL.
     """
 
@@ -237,11 +261,15 @@ class Event(Base):
         Index("ix_events_trial_id", "trial_id", "id"),
         Index("ix_events_at", "at"),
         Index("ix_events_kind", "kind"),
+        Index("ix_events_session_id", "session_id", "id"),
     )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
     trial_id: Mapped[int | None] = mapped_column(
         Integer, ForeignKey("trials.id", ondelete="CASCADE"), nullable=True
+    )
+    session_id: Mapped[int | None] = mapped_column(
+        Integer, ForeignKey("sessions.id", name="fk_events_session_id"), nullable=True
     )
     at: Mapped[dt.datetime] = mapped_column(UTCDateTime)
     t: Mapped[float | None] = mapped_column(Double, nullable=True)
@@ -249,8 +277,103 @@ class Event(Base):
     detail: Mapped[dict[str, Any]] = mapped_column(JSONType)
 
 
+class Participant(Base):
+    """An enrolled participant: a pseudonymous code (no names, no contact details) and a plan.
+
+    The plan is drawn from ``seed`` at enrolment and stored whole, with the
+    generator and its version, so it never changes afterwards.
+    """
+
+    __tablename__ = "participants"
+    __table_args__ = (UniqueConstraint("code", name="uq_participants_code"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    code: Mapped[str] = mapped_column(String(32))
+    seed: Mapped[int] = mapped_column(BigInteger)
+    plan_generator: Mapped[str] = mapped_column(String(64))
+    plan_version: Mapped[int] = mapped_column(Integer)
+    plan: Mapped[dict[str, Any]] = mapped_column(JSONType)
+    notes: Mapped[str] = mapped_column(Text, default="")
+    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime)
+
+
+class StudySession(Base):
+    """One participant's run through their plan: where the guided runner stands.
+
+    ``step_index`` is the current step of the participant's plan (its length
+    once completed) and ``stage`` where that step is (see
+    ``backend.study.runner``); ``attempt`` counts runs of the current step.
+    ``trial_id`` is the step's newest trial, ``proposed_success`` what the robot
+    reported for it. ``revision`` grows with every transition (a stale request
+    is refused). The tablet's token is kept only as its SHA-256.
+    """
+
+    __tablename__ = "sessions"
+    __table_args__ = (
+        CheckConstraint("status IN ('active', 'completed')", name="ck_sessions_status"),
+        Index("ix_sessions_participant_id", "participant_id"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    participant_id: Mapped[int] = mapped_column(
+        Integer, ForeignKey("participants.id", name="fk_sessions_participant_id")
+    )
+    status: Mapped[str] = mapped_column(String(16), default="active")
+    step_index: Mapped[int] = mapped_column(Integer, default=0)
+    stage: Mapped[str] = mapped_column(String(16))
+    attempt: Mapped[int] = mapped_column(Integer, default=1)
+    trial_id: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    proposed_success: Mapped[bool | None] = mapped_column(Boolean, nullable=True)
+    paused: Mapped[bool] = mapped_column(Boolean, default=False)
+    unblinded: Mapped[bool] = mapped_column(Boolean, default=False)
+    revision: Mapped[int] = mapped_column(Integer, default=0)
+    tablet_token_sha256: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    tablet_paired_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    started_at: Mapped[dt.datetime] = mapped_column(UTCDateTime)
+    updated_at: Mapped[dt.datetime] = mapped_column(UTCDateTime)
+    ended_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime, nullable=True)
+
+
+class SurveyResponse(Base):
+    """One answered item (long format): raw and scored, with its instrument's hash and position.
+
+    ``raw`` is the option value given (``"4"``, ``"first"``, ``"declined"``);
+    ``score`` the scored value of Likert items (reverse-coded items as 6 - raw),
+    NULL for choice items and declined answers. ``trial_id`` is the trial the
+    answer is about (perception test: the round's second trial).
+    """
+
+    __tablename__ = "survey_responses"
+    __table_args__ = (
+        UniqueConstraint("session_id", "step", "item", name="uq_survey_responses_item"),
+        Index("ix_survey_responses_session_id", "session_id", "id"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    session_id: Mapped[int] = mapped_column(
+        Integer, ForeignKey("sessions.id", name="fk_survey_responses_session_id")
+    )
+    step: Mapped[str] = mapped_column(String(64))
+    round: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    trial_id: Mapped[int | None] = mapped_column(
+        Integer, ForeignKey("trials.id", name="fk_survey_responses_trial_id"), nullable=True
+    )
+    instrument: Mapped[str] = mapped_column(String(32))
+    instrument_hash: Mapped[str] = mapped_column(String(16))
+    item: Mapped[str] = mapped_column(String(32))
+    item_position: Mapped[int] = mapped_column(Integer)
+    raw: Mapped[str] = mapped_column(String(64))
+    score: Mapped[float | None] = mapped_column(Double, nullable=True)
+    answered_at: Mapped[dt.datetime] = mapped_column(UTCDateTime)
+
+
 #: Column names of ``samples``, in table order (the order of the writer's tuples and the CSV).
 SAMPLE_COLUMNS: Final[tuple[str, ...]] = tuple(c.name for c in SampleRow.__table__.columns)
 #: Column names of ``trials`` and ``events``, in table order.
 TRIAL_COLUMNS: Final[tuple[str, ...]] = tuple(c.name for c in Trial.__table__.columns)
 EVENT_COLUMNS: Final[tuple[str, ...]] = tuple(c.name for c in Event.__table__.columns)
+PARTICIPANT_COLUMNS: Final[tuple[str, ...]] = tuple(c.name for c in Participant.__table__.columns)
+SESSION_COLUMNS: Final[tuple[str, ...]] = tuple(c.name for c in StudySession.__table__.columns)
+SURVEY_RESPONSE_COLUMNS: Final[tuple[str, ...]] = tuple(
+    c.name for c in SurveyResponse.__table__.columns
+)

@@ -37,6 +37,19 @@ from backend.storage.models import ALPHA_MODES, TRIAL_STATUSES, Event, SampleRow
 
 log = logging.getLogger(__name__)
 
+#: The columns of ``trials`` a study trial sets at its start (the plan's coordinates).
+STUDY_TRIAL_FIELDS: tuple[str, ...] = (
+    "session_id",
+    "phase",
+    "step",
+    "round",
+    "pair_position",
+    "delta",
+    "alpha_shown",
+    "data_collection",
+    "attempt",
+)
+
 #: Statuses a finished trial may get.
 FINAL_STATUSES = tuple(s for s in TRIAL_STATUSES if s != "running")
 
@@ -106,17 +119,19 @@ class Repository:
         control_rate_hz: float,
         robot: str,
         settings: Mapping[str, Any] | None = None,
-        session_id: int | None = None,
-        phase: str | None = None,
-        step: str | None = None,
+        study: Mapping[str, Any] | None = None,
         started_at: dt.datetime | None = None,
     ) -> int:
         """Insert a running trial and commit; return its id.
 
         ``alpha_mode`` is ``'fixed'`` or ``'dial'``; ``alpha_initial`` in
         [0, 1]; ``control_rate_hz`` in Hz; ``settings`` is the JSON of every
-        setting in force; ``started_at`` (UTC) defaults to now.
+        setting in force; ``started_at`` (UTC) defaults to now. ``study`` holds
+        the plan's coordinates of a study trial (``STUDY_TRIAL_FIELDS``).
         """
+        unknown = set(study or {}) - set(STUDY_TRIAL_FIELDS)
+        if unknown:
+            raise ValueError(f"unknown study fields {sorted(unknown)}; known: {STUDY_TRIAL_FIELDS}")
         if alpha_mode not in ALPHA_MODES:
             raise ValueError(f"alpha_mode must be one of {ALPHA_MODES}, got {alpha_mode!r}")
         if not 0.0 <= alpha_initial <= 1.0:
@@ -131,9 +146,7 @@ class Repository:
             "control_rate_hz": float(control_rate_hz),
             "robot": robot,
             "settings": dict(settings or {}),
-            "session_id": session_id,
-            "phase": phase,
-            "step": step,
+            **dict(study or {}),
             "started_at": _aware(started_at),
             "status": "running",
         }

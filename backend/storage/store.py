@@ -21,7 +21,7 @@ import dataclasses
 import datetime as dt
 import logging
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -123,11 +123,12 @@ class DatabaseTrialStore:
         robot: str,
         rate_hz: float,
         settings: dict[str, Any],
-        session_id: int | None = None,
-        phase: str | None = None,
-        step: str | None = None,
+        study: Mapping[str, Any] | None = None,
     ) -> int:
-        """Insert a running trial for ``spec`` and commit; return its id."""
+        """Insert a running trial for ``spec`` and commit; return its id.
+
+        ``study``: the plan's coordinates of a study trial (session, phase, step ...).
+        """
         return self.repo.create_trial(
             task=spec.task,
             goal=spec.goal,
@@ -136,9 +137,7 @@ class DatabaseTrialStore:
             control_rate_hz=rate_hz,
             robot=robot,
             settings=settings,
-            session_id=session_id,
-            phase=phase,
-            step=step,
+            study=study,
         )
 
     def recorder_for(self, trial_id: int) -> Recorder:

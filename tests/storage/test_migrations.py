@@ -8,7 +8,7 @@ import pytest
 from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
-from sqlalchemy import inspect
+from sqlalchemy import inspect, text
 
 from backend.storage.db import (
     alembic_config,
@@ -24,8 +24,8 @@ from backend.storage.models import Base
 HEAD = ScriptDirectory.from_config(alembic_config()).get_current_head()
 
 
-def test_there_is_one_head_and_it_is_the_initial_revision():
-    assert HEAD == "0001"
+def test_there_is_one_head_and_it_is_the_study_revision():
+    assert HEAD == "0002"
 
 
 def test_upgrade_from_empty_to_head_gives_the_models_schema(db_url):
@@ -40,6 +40,9 @@ def test_upgrade_from_empty_to_head_gives_the_models_schema(db_url):
             "trials",
             "samples",
             "events",
+            "participants",
+            "sessions",
+            "survey_responses",
         }
         with engine.connect() as conn:
             diff = compare_metadata(
@@ -111,5 +114,59 @@ def test_in_memory_sqlite_is_refused_by_the_writer():
     try:
         with pytest.raises(ValueError, match="in-memory"):
             SampleWriter(engine)
+    finally:
+        engine.dispose()
+
+
+def test_upgrade_from_0001_keeps_every_trial_sample_and_event(db_url):
+    """The study revision rebuilds trials on SQLite: nothing may cascade away."""
+    upgrade(db_url, "0001")
+    engine = make_engine(db_url)
+    try:
+        with engine.begin() as conn:
+            conn.execute(
+                text(
+                    "INSERT INTO trials (id, task, goal, alpha_mode, alpha_initial, "
+                    "control_rate_hz, robot, settings, started_at, status) VALUES "
+                    "(1, 'cylinder', 'near', 'dial', 0.5, 500, 'twin', '{}', "
+                    "'2026-01-01 00:00:00', 'ok')"
+                )
+            )
+            cols = ", ".join(
+                c
+                for c in (
+                    "grasp_button",
+                    "grasp_phase",
+                    "stale_input",
+                    "speed_limited",
+                    "workspace_limited",
+                    "goal_limited",
+                    "estop",
+                )
+            )
+            for tick in range(3):
+                conn.execute(
+                    text(
+                        f"INSERT INTO samples (trial_id, tick, {cols}) "
+                        "VALUES (1, :tick, false, 'idle', false, false, false, false, false)"
+                    ),
+                    {"tick": tick},
+                )
+            conn.execute(
+                text(
+                    "INSERT INTO events (trial_id, at, kind, detail) "
+                    "VALUES (1, '2026-01-01 00:00:01', 'button', '{}')"
+                )
+            )
+        upgrade(engine)
+        assert current_revision(engine) == HEAD
+        with engine.connect() as conn:
+            assert conn.execute(text("SELECT count(*) FROM samples")).scalar_one() == 3
+            assert conn.execute(text("SELECT count(*) FROM events")).scalar_one() == 1
+            assert conn.execute(text("SELECT session_id FROM trials")).scalar_one() is None
+            fks = {fk["name"] for fk in inspect(conn).get_foreign_keys("trials")}
+            assert "fk_trials_session_id" in fks
+            if conn.dialect.name == "sqlite":
+                assert conn.exec_driver_sql("PRAGMA foreign_keys").scalar_one() == 1
     finally:
         engine.dispose()

@@ -102,9 +102,7 @@ def test_create_get_list_and_validation(engine):
             control_rate_hz=500.0,
             robot="twin",
             settings={"v_max": 0.1, "nested": {"x": [1, 2]}},
-            session_id=7,
-            phase="training",
-            step="3",
+            study={"phase": "training", "step": "3", "round": 2, "attempt": 1},
             started_at=started,
         )
         for _ in range(3)
@@ -121,7 +119,17 @@ def test_create_get_list_and_validation(engine):
         "running",
     )
     assert t.settings == {"v_max": 0.1, "nested": {"x": [1, 2]}}
-    assert (t.session_id, t.phase, t.step) == (7, "training", "3")
+    assert (t.session_id, t.phase, t.step, t.round, t.attempt) == (None, "training", "3", 2, 1)
+    with pytest.raises(ValueError, match="unknown study fields"):
+        repo.create_trial(
+            task="cylinder",
+            goal="near",
+            alpha_mode="fixed",
+            alpha_initial=0.25,
+            control_rate_hz=500.0,
+            robot="twin",
+            study={"participant": "P1"},
+        )
     assert [x.id for x in repo.list_trials(2)] == [ids[2], ids[1]]
     assert repo.get_trial(10_000) is None
     with pytest.raises(TrialNotFoundError):
