@@ -3,6 +3,7 @@
 ``soalab serve``      the study service: control loop, 3D views, panel, database
 ``soalab export``     every table as CSV with its codebook
 ``soalab simulate``   one scripted trial on the MuJoCo twin, summarized
+``soalab plan``       the study plan a participant with a given seed gets
 ``soalab bench loop`` the 500 Hz real-time loop's timing
 ``soalab bench sim``  a scripted trial as fast as possible (real-time factor)
 
@@ -27,6 +28,7 @@ from backend.control.loop import LoopConfig, RealTimeClock
 from backend.control.scripted_trial import run_scripted_trial
 from backend.inputs.scripted import DialPolicy, ParticipantProfile
 from backend.robots.twin import TwinRobot
+from backend.study.plan import MAX_SEED, Plan, PlanError, check_seed, draw_plan
 from sim.errors import SimError
 from sim.tasks import TASK_NAMES
 
@@ -101,6 +103,67 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _seed(text: str) -> int:
+    """A participant's seed: an integer in [0, MAX_SEED] (argparse type)."""
+    try:
+        return check_seed(int(text))
+    except (ValueError, PlanError):
+        raise argparse.ArgumentTypeError(
+            f"a seed is an integer from 0 to {MAX_SEED}, got {text!r}"
+        ) from None
+
+
+def _alpha_setting(alpha_mode: str | None, alpha: float | None, show_alpha: bool) -> str:
+    """A trial's alpha as the plan listing shows it, e.g. ``dial from 0.5, shown``."""
+    shown = "shown" if show_alpha else "hidden"
+    if alpha_mode == "dial":
+        return f"dial from {alpha:g}, {shown}"
+    return f"fixed {alpha:g}, {shown}"
+
+
+def plan_report(plan: Plan, emit: Callable[[str], None]) -> None:
+    """Write ``plan`` for a person to read: header, perception rounds, orders, every step."""
+    emit(f"plan: {plan.generator} version {plan.plan_version}, seed {plan.seed}")
+    emit("")
+    emit("perception rounds")
+    emit(f"  {'round':>5}  {'α first':>8}  {'α second':>8}  {'Δ':>5}")
+    for r in plan.perception_rounds:
+        emit(f"  {r.round:>5}  {r.alpha_first:>8.2f}  {r.alpha_second:>8.2f}  {r.delta:>5.2f}")
+    emit("")
+    for label, conditions in (
+        ("final training", plan.final_training),
+        ("preference trials", plan.preference_trials),
+    ):
+        emit(f"{label}:")
+        for i, c in enumerate(conditions, start=1):
+            emit(f"  {i}. {c.task} {c.goal}")
+    emit("")
+    emit("steps")
+    phase_width = max(len(s.phase) for s in plan.steps)
+    kind_width = max(len(s.kind) for s in plan.steps)
+    number_width = len(str(len(plan.steps) - 1))
+    for s in plan.steps:
+        line = f"  {s.index:>{number_width}}  {s.phase:<{phase_width}}  {s.kind:<{kind_width}}  "
+        line += s.title
+        if s.kind == "trial":
+            line += f" [α {_alpha_setting(s.alpha_mode, s.alpha, s.show_alpha)}"
+            if s.repeatable:
+                line += ", repeatable"
+            if s.data_collection:
+                line += ", recorded"
+            line += "]"
+        emit(line)
+
+
+def _cmd_plan(args: argparse.Namespace) -> int:
+    plan = draw_plan(args.seed)
+    if args.json:
+        print(json.dumps(plan.to_json_dict()))
+    else:
+        plan_report(plan, print)
+    return 0
+
+
 # The web stack (FastAPI, uvicorn, viser, SQLAlchemy) is imported only by the commands
 # that serve or read the database, so that `soalab simulate` and `soalab bench` start fast
 # and need none of it.
@@ -124,7 +187,20 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
     from backend.main import create_app  # noqa: PLC0415
 
-    settings = _settings(host=args.host, port=args.port, data_dir=args.data_dir, robot=args.robot)
+    settings = _settings(
+        host=args.host,
+        port=args.port,
+        data_dir=args.data_dir,
+        robot=args.robot,
+        rehearsal=args.rehearsal or None,
+        rehearsal_speed=args.rehearsal_speed,
+    )
+    if settings.rehearsal:
+        print(
+            f"SoA Lab: REHEARSAL: a scripted participant drives every trial, "
+            f"time runs {settings.rehearsal_speed:g}x real time",
+            flush=True,
+        )
     print(
         f"SoA Lab: experimenter panel on http://{settings.host}:{settings.port}/ "
         f"(robot {settings.robot}, data in {settings.data_dir.resolve()})",
@@ -224,6 +300,18 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--port", type=int, default=None, help="panel port (default 8000)")
     serve.add_argument("--data-dir", type=Path, default=None, help="default ./data")
     serve.add_argument("--robot", choices=["twin"], default=None, help="robot driver")
+    serve.add_argument(
+        "--rehearsal",
+        action="store_true",
+        help="a scripted participant drives every trial: a dry run of the protocol",
+    )
+    serve.add_argument(
+        "--rehearsal-speed",
+        type=float,
+        default=None,
+        metavar="X",
+        help="with --rehearsal: run time X times faster than real time (1-20)",
+    )
     serve.set_defaults(func=_cmd_serve)
 
     export = sub.add_parser("export", help="write every table as CSV with its codebook")
@@ -237,6 +325,11 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--realtime", action="store_true", help="run at wall-clock speed")
     sim.add_argument("--timeout", type=_positive(float), default=60.0, help="seconds")
     sim.set_defaults(func=_cmd_simulate)
+
+    plan = sub.add_parser("plan", help="the study plan a participant with this seed gets")
+    plan.add_argument("--seed", type=_seed, required=True, help=f"0 to {MAX_SEED}")
+    plan.add_argument("--json", action="store_true", help="print only the plan as one JSON line")
+    plan.set_defaults(func=_cmd_plan)
 
     bench = sub.add_parser("bench", help="benchmarks").add_subparsers(dest="bench", required=True)
     loop = bench.add_parser("loop", help="the real-time control loop on the twin")

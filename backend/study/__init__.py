@@ -1,0 +1,1 @@
+"""The study: participants, their plans, the guided runner, the tablet and its instruments."""
