@@ -8,13 +8,22 @@ never in the middle of a session.
 
 from __future__ import annotations
 
+import ipaddress
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 RobotName = Literal["twin"]
+
+
+def is_loopback(host: str) -> bool:
+    """Is ``host`` an address only this machine can reach?"""
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return host == "localhost"
 
 
 class Settings(BaseSettings):
@@ -50,6 +59,26 @@ class Settings(BaseSettings):
         0.05, gt=0, le=0.1, description="writer commits at least this often"
     )
     ws_max_message_bytes: int = Field(4096, ge=256, le=1 << 20)
+    experimenter_secret: SecretStr | None = Field(
+        None,
+        min_length=12,
+        description="the panel's password when served on a non-loopback address "
+        "(default: one is generated and printed at start)",
+    )
+    public_url: str | None = Field(
+        None,
+        description="the address tablets reach the service at, for the pairing QR code "
+        "(default: the address the panel was opened at)",
+    )
+    rehearsal: bool = Field(
+        False, description="a scripted participant drives every trial (a dry run, no people)"
+    )
+    rehearsal_speed: float = Field(
+        1.0,
+        ge=1.0,
+        le=20.0,
+        description="how much faster than real time a rehearsal runs (needs rehearsal)",
+    )
 
     @field_validator("database_url")
     @classmethod
@@ -70,6 +99,20 @@ class Settings(BaseSettings):
                 f"viser_experimenter_port ({self.viser_experimenter_port}) must differ"
             )
         return self
+
+    @model_validator(mode="after")
+    def _speed_needs_rehearsal(self) -> Settings:
+        if self.rehearsal_speed != 1.0 and not self.rehearsal:
+            raise ValueError(
+                "rehearsal_speed > 1 needs rehearsal: a person's input would be stale "
+                "on a clock that runs faster than real time"
+            )
+        return self
+
+    @property
+    def loopback_only(self) -> bool:
+        """Is the web service reachable from this machine only (no login needed)?"""
+        return is_loopback(self.host)
 
     @property
     def resolved_database_url(self) -> str:

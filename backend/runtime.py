@@ -13,12 +13,14 @@ from pathlib import Path
 from typing import Any
 
 from backend.config import Settings
-from backend.control.loop import LoopConfig
+from backend.control.loop import LoopConfig, RealTimeClock
 from backend.control.service import ControlService
 from backend.inputs.mappings import GamepadMappings
 from backend.robots.base import Robot
 from backend.robots.twin import TwinRobot
 from backend.storage.store import DatabaseTrialStore
+from backend.study.service import StudyService
+from backend.study.store import StudyStore
 from backend.view.service import ViewService
 
 log = logging.getLogger(__name__)
@@ -56,8 +58,14 @@ class Runtime:
             robot,
             self.store,
             config=config,
+            clock=RealTimeClock(speed=settings.rehearsal_speed),
             settings_snapshot=settings.model_dump(mode="json"),
+            rehearsal=settings.rehearsal,
         )
+        self.study = StudyService(StudyStore(self.store.engine), self.service)
+        cut = self.study.recover()
+        if cut:
+            log.warning("sessions %s resume with an interrupted trial to re-run", cut)
         self.view: ViewService | None = None
         self.viser_port: int | None = None
         self.viser_experimenter_port: int | None = None
@@ -67,7 +75,10 @@ class Runtime:
         self.service.start()
         try:
             self.view = ViewService.start(
-                self.service, self.settings, host=self.settings.viser_host
+                self.service,
+                self.settings,
+                host=self.settings.viser_host,
+                show_alpha=lambda: self.service.alpha_shown,
             )
         except BaseException:
             self.service.shutdown()

@@ -99,19 +99,24 @@ class RealTimeClock:
 
     ``time.sleep`` alone wakes up to a millisecond late; spinning the last
     0.3 ms costs that much CPU per tick and brings lateness to microseconds.
+    ``speed`` > 1 runs time faster than the wall clock by that factor (a
+    rehearsal with the scripted participant); ``spin_s`` stays wall seconds.
     """
 
-    def __init__(self, *, spin_s: float = 0.0003) -> None:
+    def __init__(self, *, spin_s: float = 0.0003, speed: float = 1.0) -> None:
+        if not (math.isfinite(speed) and speed > 0):
+            raise ValueError(f"clock speed must be > 0, got {speed}")
         self.spin_s = spin_s
+        self.speed = speed
         self._t0 = time.perf_counter()
 
     def now(self) -> float:
-        """Seconds since the clock was made."""
-        return time.perf_counter() - self._t0
+        """Seconds since the clock was made (times ``speed``)."""
+        return (time.perf_counter() - self._t0) * self.speed
 
     def sleep_until(self, deadline: float) -> None:
-        """Sleep until ``spin_s`` before ``deadline``, then spin to it."""
-        remaining = deadline - self.now() - self.spin_s
+        """Sleep until ``spin_s`` (wall) before ``deadline``, then spin to it."""
+        remaining = (deadline - self.now()) / self.speed - self.spin_s
         if remaining > 0:
             time.sleep(remaining)
         while self.now() < deadline:

@@ -18,7 +18,7 @@ import queue
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from concurrent.futures import Future
 from dataclasses import dataclass
 from typing import Any, Literal, Protocol
@@ -35,6 +35,7 @@ from backend.control.loop import (
 )
 from backend.control.sample import Sample
 from backend.inputs.hub import InputHub
+from backend.inputs.scripted import DialPolicy, ParticipantProfile, ScriptedParticipant
 from backend.inputs.state import InputSource, InputState
 from backend.robots.base import Robot
 from backend.stats import percentiles
@@ -54,7 +55,15 @@ class ServiceError(RuntimeError):
 class TrialStore(Protocol):
     """What the service needs from storage."""
 
-    def create_trial(self, spec: TrialSpec, *, robot: str, rate_hz: float, settings: dict) -> int:
+    def create_trial(
+        self,
+        spec: TrialSpec,
+        *,
+        robot: str,
+        rate_hz: float,
+        settings: dict,
+        study: Mapping[str, Any] | None = None,
+    ) -> int:
         """Insert a running trial and commit it; return its id."""
         ...
 
@@ -75,13 +84,20 @@ class TrialStore(Protocol):
 
 @dataclass(frozen=True)
 class TrialSpec:
-    """What the experimenter asks for: object, goal pose, and how alpha is set."""
+    """What the experimenter asks for: object, goal pose, and how alpha is set.
+
+    ``show_alpha`` False hides alpha from the participant's display (the
+    perception test); ``blind`` also hides it from the experimenter's live
+    state, until the next trial or an explicit unblinding.
+    """
 
     task: str
     goal: str
     alpha_mode: AlphaMode = "dial"
     #: The fixed alpha, or where the dial starts.
     alpha: float = 0.5
+    show_alpha: bool = True
+    blind: bool = False
 
     def __post_init__(self) -> None:
         if self.task not in TASK_NAMES:
@@ -95,10 +111,15 @@ class TrialSpec:
             raise ServiceError(f"alpha_mode must be 'fixed' or 'dial', got {self.alpha_mode!r}")
         if not (isinstance(self.alpha, (int, float)) and 0.0 <= self.alpha <= 1.0):
             raise ServiceError(f"alpha must be in [0, 1], got {self.alpha!r}")
+        if not isinstance(self.show_alpha, bool) or not isinstance(self.blind, bool):
+            raise ServiceError("show_alpha and blind must be true or false")
 
 
 class _GatedInput:
-    """Passes the hub's input through only while a trial runs (otherwise: no input, arm holds)."""
+    """Passes its source's input through only while a trial runs (otherwise: no input).
+
+    The source is the input hub, or the scripted participant in a rehearsal.
+    """
 
     def __init__(self, source: InputSource) -> None:
         self.source = source
@@ -138,8 +159,17 @@ class ControlService:
         config: LoopConfig | None = None,
         clock: Clock | None = None,
         settings_snapshot: dict[str, Any] | None = None,
+        rehearsal: bool = False,
     ) -> None:
         self.robot = robot
+        #: A scripted participant drives every trial (a dry run of the protocol, no people).
+        self.rehearsal = rehearsal
+        self._scripted: ScriptedParticipant | None = None
+        #: Is alpha shown on the participant's display (the newest trial's ``show_alpha``).
+        self.alpha_shown = True
+        #: Is alpha hidden from the experimenter's live state (newest trial's ``blind``).
+        self.blind = False
+        self._trial_end_listeners: list[Callable[[int, str, bool | None], None]] = []
         self.store = store
         self.clock: Clock = clock or RealTimeClock()
         self.settings_snapshot = settings_snapshot or {}
@@ -264,8 +294,25 @@ class ControlService:
             except Exception as exc:
                 future.set_exception(exc)
 
-    def start_trial(self, spec: TrialSpec, timeout_s: float = 5.0) -> int:
-        """Create the trial's row, reset the scene for it and start recording; returns its id."""
+    def add_trial_end_listener(self, listener: Callable[[int, str, bool | None], None]) -> None:
+        """Call ``listener(trial_id, status, grasp_success)`` once each trial is closed.
+
+        It runs on the supervisor thread after the trial's row has its outcome
+        and metrics; an exception is logged and does not stop the others.
+        """
+        self._trial_end_listeners = [*self._trial_end_listeners, listener]
+
+    def start_trial(
+        self,
+        spec: TrialSpec,
+        timeout_s: float = 5.0,
+        *,
+        study: Mapping[str, Any] | None = None,
+    ) -> int:
+        """Create the trial's row, reset the scene for it and start recording; returns its id.
+
+        ``study``: the plan's coordinates stored with the trial (session, step ...).
+        """
         if self._trial is not None:
             raise ServiceError(
                 f"trial {self._trial.trial_id} is still running; stop it before starting another"
@@ -277,6 +324,7 @@ class ControlService:
             robot=self.robot.name,
             rate_hz=self.loop.config.rate_hz,
             settings=self.settings_snapshot,
+            study=study,
         )
 
         def begin() -> int:
@@ -285,6 +333,9 @@ class ControlService:
             self._setup_scene(spec.task, spec.goal)
             fixed = spec.alpha if spec.alpha_mode == "fixed" else None
             self.loop.set_alpha_mode(fixed, spec.alpha)
+            self.alpha_shown, self.blind = spec.show_alpha, spec.blind
+            if self.rehearsal:
+                self._drive_scripted(trial_id, spec)
             self._recorder.target = self.store.recorder_for(trial_id)
             self.loop.restart_ticks()
             self._trial = _RunningTrial(trial_id, spec, self.clock.now())
@@ -358,6 +409,19 @@ class ControlService:
         self._task, self._goal = task, goal
         self.loop.p_goal = goal_position(task, goal)
 
+    def _drive_scripted(self, trial_id: int, spec: TrialSpec) -> None:
+        """Let a scripted participant (seeded by the trial's id) drive this trial."""
+        profile = ParticipantProfile(
+            v_max=self.loop.config.v_max, dial=DialPolicy(initial_alpha=spec.alpha)
+        )
+        now = self.clock.now()
+        participant = ScriptedParticipant(
+            goal_position(spec.task, spec.goal), seed=trial_id, profile=profile, start_t=now
+        )
+        participant.perceive(now, self.robot.read_state().p_tcp)
+        self._scripted = participant
+        self._gate.source = participant
+
     def _end_trial_intent(self, status: TrialStatus) -> Callable[[], int]:
         def end() -> int:
             if self._trial is None:
@@ -370,6 +434,8 @@ class ControlService:
         trial = self._trial
         assert trial is not None
         self._gate.open = False
+        self._gate.source = self.hub
+        self._scripted = None
         self._recorder.target = NullRecorder()
         self._trial = None
         self.store.add_event(
@@ -382,6 +448,9 @@ class ControlService:
         return trial.trial_id
 
     def _on_tick(self, s: Sample) -> None:
+        scripted = self._scripted
+        if scripted is not None:
+            scripted.perceive(s.t, s.p_tcp)
         for listener in self._tick_listeners:  # a snapshot: the list is replaced, not mutated
             try:
                 listener(s)
@@ -458,6 +527,12 @@ class ControlService:
                     "marked interrupted at the next start",
                     trial_id,
                 )
+                continue
+            for listener in self._trial_end_listeners:
+                try:
+                    listener(trial_id, status, grasp_success)
+                except Exception:
+                    log.exception("trial end listener %r failed for trial %d", listener, trial_id)
 
     # --- what the panel shows ------------------------------------------------------------
 
@@ -508,12 +583,15 @@ class ControlService:
                 "task": trial.spec.task,
                 "goal": trial.spec.goal,
                 "alpha_mode": trial.spec.alpha_mode,
+                "show_alpha": trial.spec.show_alpha,
                 "elapsed_s": self.clock.now() - trial.started_t,
                 "theta_d_mean_rad": trial.theta_sum / trial.theta_n if trial.theta_n else None,
             },
             "driver": self.hub.driver,
             "estop": self.loop.halted,
             "alpha": self.loop.alpha,
+            "alpha_blinded": self.blind,
+            "rehearsal": self.rehearsal,
         }
         if s is not None:
             goal_distance = float(np.linalg.norm(self.loop.p_goal - s.p_tcp))
@@ -536,6 +614,8 @@ class ControlService:
                 goal_distance_m=goal_distance,
                 at_goal=goal_distance <= self.loop.config.goal_tol,
             )
+        if self.blind:
+            out["alpha"] = None
         return out
 
 

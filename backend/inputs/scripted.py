@@ -79,7 +79,7 @@ class ScriptedParticipant:
     tick; the loop samples it with ``read(now)``. ``silent_after_s`` makes the
     device stop reporting at that time (a cable pulled): ``read`` then keeps
     returning the last input with its old time stamp, which the loop must treat
-    as stale.
+    as stale. ``start_t`` (s) is the loop time it starts at (0 for a loop of its own).
     """
 
     def __init__(
@@ -89,6 +89,7 @@ class ScriptedParticipant:
         seed: int,
         profile: ParticipantProfile | None = None,
         silent_after_s: float | None = None,
+        start_t: float = 0.0,
     ) -> None:
         self.p_goal = np.asarray(p_goal, dtype=float).reshape(3)
         self.profile = profile or ParticipantProfile()
@@ -97,10 +98,10 @@ class ScriptedParticipant:
         self._seen_t: list[float] = []
         self._seen_p: list[FloatArray] = []
         self._state: InputState | None = None
-        self._next_update = 0.0
+        self._next_update = start_t
         self._noise = np.zeros(3)
         self._speed = self._draw_speed()
-        self._next_speed_change = self.profile.speed_period_s
+        self._next_speed_change = start_t + self.profile.speed_period_s
         self._alpha = self.profile.dial.initial_alpha
         self._pressed_at: float | None = None
         self.alpha_changes = 0
