@@ -2,19 +2,40 @@
 
 from __future__ import annotations
 
+import logging
+import secrets
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
 
 from fastapi import FastAPI
-from fastapi.responses import RedirectResponse
+from fastapi.responses import FileResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
 
-from backend.api import routes, ws
+from backend.api import routes, study, ws
+from backend.api.access import AccessPolicy
 from backend.config import Settings
 from backend.runtime import Runtime
 
 FRONTEND_DIR = Path(__file__).resolve().parent.parent / "frontend"
+
+log = logging.getLogger(__name__)
+
+
+def access_policy(settings: Settings) -> AccessPolicy:
+    """No login on loopback; elsewhere the configured secret, or a new one printed now."""
+    if settings.loopback_only:
+        return AccessPolicy(None, required=False)
+    if settings.experimenter_secret is not None:
+        return AccessPolicy(settings.experimenter_secret.get_secret_value(), required=True)
+    secret = secrets.token_urlsafe(12)
+    log.warning(
+        "served on %s: the panel asks for the experimenter's secret, generated for this "
+        "run: %s (set SOALAB_EXPERIMENTER_SECRET to choose one)",
+        settings.host,
+        secret,
+    )
+    return AccessPolicy(secret, required=True)
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -34,12 +55,20 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app = FastAPI(title="SoA Lab", version="0.1.0", lifespan=lifespan)
     app.state.runtime = None
     app.state.settings = settings
+    app.state.access = access_policy(settings)
+    app.include_router(routes.public)
     app.include_router(routes.router)
+    app.include_router(study.router)
+    app.include_router(study.tablet)
     app.include_router(ws.router)
     app.mount("/static", StaticFiles(directory=FRONTEND_DIR), name="static")
 
     @app.get("/", include_in_schema=False)
     def panel() -> RedirectResponse:
         return RedirectResponse("/static/index.html")
+
+    @app.get("/tablet/{session_id}", include_in_schema=False)
+    def tablet_page(session_id: int) -> FileResponse:
+        return FileResponse(FRONTEND_DIR / "tablet.html", headers={"Cache-Control": "no-store"})
 
     return app

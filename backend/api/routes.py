@@ -10,12 +10,14 @@ from pathlib import Path
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, HTTPException, Query, Request, status
-from fastapi.responses import FileResponse
+from fastapi.responses import FileResponse, Response
 from starlette.background import BackgroundTask
 
+from backend.api.access import COOKIE_NAME, AccessPolicy, bearer, require_experimenter
 from backend.api.schemas import (
     GamepadMapping,
     Health,
+    Login,
     SceneReset,
     TrialCreate,
     TrialStarted,
@@ -36,14 +38,17 @@ def get_runtime(request: Request) -> Runtime:
 
 RuntimeDep = Annotated[Runtime, Depends(get_runtime)]
 
-router = APIRouter(prefix="/api")
+#: The experimenter's routes (the secret is required when served on the network).
+router = APIRouter(prefix="/api", dependencies=[Depends(require_experimenter)])
+#: Routes anyone who reaches the service may call: health, and logging in.
+public = APIRouter(prefix="/api")
 
 
 def _conflict(exc: ServiceError) -> HTTPException:
     return HTTPException(status.HTTP_409_CONFLICT, str(exc))
 
 
-@router.get("/health", response_model=Health)
+@public.get("/health", response_model=Health)
 def health(rt: RuntimeDep) -> Health:
     """Is the loop running, on which robot, and where is the 3D view."""
     svc = rt.service
@@ -57,6 +62,38 @@ def health(rt: RuntimeDep) -> Health:
         loop_running=svc.running,
         database=rt.database_label,
     )
+
+
+@public.get("/access")
+def access(request: Request) -> dict[str, bool]:
+    """Does the panel need the experimenter's secret, and does this browser have it."""
+    policy: AccessPolicy = request.app.state.access
+    token = bearer(request.headers.get("authorization")) or request.cookies.get(COOKIE_NAME)
+    return {"login_required": policy.required, "logged_in": policy.allows(token)}
+
+
+@public.post("/login")
+def login(body: Login, request: Request, response: Response) -> dict[str, bool]:
+    """Check the experimenter's secret and keep it in an HttpOnly cookie for this browser."""
+    policy: AccessPolicy = request.app.state.access
+    if not policy.allows(body.secret):
+        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "wrong secret")
+    if policy.required:
+        response.set_cookie(
+            COOKIE_NAME,
+            body.secret,
+            httponly=True,
+            samesite="strict",
+            secure=request.url.scheme == "https",
+        )
+    return {"logged_in": True}
+
+
+@public.post("/logout")
+def logout(response: Response) -> dict[str, bool]:
+    """Forget this browser's secret."""
+    response.delete_cookie(COOKIE_NAME)
+    return {"logged_in": False}
 
 
 @router.get("/state")
@@ -96,7 +133,7 @@ def tasks() -> dict[str, Any]:
 def start_trial(body: TrialCreate, rt: RuntimeDep) -> TrialStarted:
     """Reset the scene for the trial and start recording it."""
     try:
-        spec = TrialSpec(body.task, body.goal, body.alpha_mode, body.alpha)
+        spec = TrialSpec(body.task, body.goal, body.alpha_mode, body.alpha, body.show_alpha)
     except ServiceError as exc:
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)) from exc
     try:
@@ -120,7 +157,7 @@ def list_trials(
     rt: RuntimeDep, limit: Annotated[int, Query(ge=1, le=1000)] = 20
 ) -> list[dict[str, Any]]:
     """The most recent trials with their metrics, newest first."""
-    return rt.store.list_trials(limit)
+    return rt.study.mask_trials(rt.store.list_trials(limit))
 
 
 @router.get("/trials/{trial_id}")
@@ -129,7 +166,7 @@ def get_trial(trial_id: int, rt: RuntimeDep) -> dict[str, Any]:
     trial = rt.store.get_trial(trial_id)
     if trial is None:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no trial {trial_id}")
-    return trial
+    return rt.study.mask_trials([trial])[0]
 
 
 @router.post("/scene/reset")

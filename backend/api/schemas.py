@@ -26,6 +26,7 @@ class TrialCreate(Strict):
         "dial", description="fixed: alpha stays at `alpha`; dial: the participant sets it"
     )
     alpha: float = Field(0.5, ge=0.0, le=1.0, description="fixed alpha, or the dial's start")
+    show_alpha: bool = Field(True, description="show alpha on the participant's display")
 
 
 class TrialStop(Strict):
@@ -75,3 +76,56 @@ class GamepadMapping(Strict):
     invert_y: bool = True
     invert_twist: bool = False
     invert_dial: bool = True
+
+
+class Login(Strict):
+    """The experimenter's secret."""
+
+    secret: str = Field(min_length=1, max_length=200)
+
+
+class ParticipantCreate(Strict):
+    """Enrol a participant: a pseudonymous code only, never a name or contact detail."""
+
+    code: str = Field(min_length=1, max_length=32, description="e.g. P07")
+    seed: int | None = Field(
+        None, ge=0, le=2**53 - 1, description="the plan's seed (default: drawn at random)"
+    )
+    notes: str = Field("", max_length=2000, description="the experimenter's notes")
+
+
+class SessionCreate(Strict):
+    """Open a session for an enrolled participant."""
+
+    participant_id: int = Field(ge=1)
+
+
+class SessionAction(Strict):
+    """One of the runner's actions (see ``backend.study.runner``)."""
+
+    action: Literal[
+        "continue",
+        "start_trial",
+        "stop_trial",
+        "confirm",
+        "repeat",
+        "rerun",
+        "skip",
+        "pause",
+        "resume",
+        "unblind",
+        "blind",
+    ]
+    reason: str | None = Field(None, max_length=500, description="why (re-run, skip, unblind)")
+    success: bool | None = Field(None, description="confirm: did the grasp succeed")
+    revision: int | None = Field(
+        None, ge=0, description="the session revision the request saw (refused if stale)"
+    )
+
+
+class TabletAnswers(Strict):
+    """One screen's answers from the tablet."""
+
+    screen_key: str = Field(min_length=1, max_length=200)
+    instrument_hash: str = Field(min_length=1, max_length=64)
+    answers: dict[str, str | int] = Field(max_length=50)

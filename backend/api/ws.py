@@ -29,6 +29,7 @@ from typing import Any
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
+from backend.api.access import websocket_allowed
 from backend.inputs.hub import NotDriverError
 from backend.inputs.state import InvalidInputError
 from backend.runtime import Runtime
@@ -76,6 +77,9 @@ async def input_socket(websocket: WebSocket) -> None:
     hub = runtime.service.hub
     max_bytes = runtime.settings.ws_max_message_bytes
     client = websocket.query_params.get("name", "page") + "-" + uuid.uuid4().hex[:8]
+    if not websocket_allowed(websocket):
+        await websocket.close(code=1008, reason="log in with the experimenter's secret")
+        return
     await websocket.accept()
     hub.connect(client)
     rejections = _Rejections(runtime, client)

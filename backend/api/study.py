@@ -1,0 +1,154 @@
+"""The study's HTTP API: participants, sessions and their runner, tablet pairing, the tablet.
+
+Experimenter routes (``/api/participants``, ``/api/sessions``) need the
+experimenter's secret when served on the network; the tablet's routes
+(``/api/tablet/{session_id}/...``) take that session's tablet token as a
+bearer token and answer nothing else. Refusals carry a message that says why:
+404 unknown, 409 not possible now (an illegal transition, a stale request),
+422 malformed, 401/403 a missing or foreign tablet token.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+import segno
+from fastapi import APIRouter, Depends, Header, HTTPException, Request, status
+
+from backend.api.access import bearer, require_experimenter
+from backend.api.routes import RuntimeDep
+from backend.api.schemas import ParticipantCreate, SessionAction, SessionCreate, TabletAnswers
+from backend.config import is_loopback
+from backend.study.service import StudyError
+
+router = APIRouter(prefix="/api", dependencies=[Depends(require_experimenter)])
+tablet = APIRouter(prefix="/api/tablet")
+
+
+def _http(exc: StudyError) -> HTTPException:
+    return HTTPException(exc.status, str(exc))
+
+
+@router.post("/participants", status_code=status.HTTP_201_CREATED)
+def enrol(body: ParticipantCreate, rt: RuntimeDep) -> dict[str, Any]:
+    """Enrol a participant; the plan is drawn from the seed and stored now."""
+    try:
+        return rt.study.enrol(body.code, body.seed, body.notes)
+    except StudyError as exc:
+        raise _http(exc) from exc
+
+
+@router.get("/participants")
+def participants(rt: RuntimeDep) -> list[dict[str, Any]]:
+    """Every participant, newest first, with their sessions."""
+    return rt.study.participants()
+
+
+@router.get("/participants/{participant_id}")
+def participant(participant_id: int, rt: RuntimeDep) -> dict[str, Any]:
+    """One participant."""
+    try:
+        return rt.study.participant(participant_id)
+    except StudyError as exc:
+        raise _http(exc) from exc
+
+
+@router.get("/participants/{participant_id}/plan")
+def participant_plan(participant_id: int, rt: RuntimeDep) -> dict[str, Any]:
+    """A participant's whole stored plan, alphas included (for the protocol's records)."""
+    try:
+        return rt.study.plan(participant_id).to_json_dict()
+    except StudyError as exc:
+        raise _http(exc) from exc
+
+
+@router.post("/sessions", status_code=status.HTTP_201_CREATED)
+def start_session(body: SessionCreate, rt: RuntimeDep) -> dict[str, Any]:
+    """Open a session at the first step of the participant's plan."""
+    try:
+        return rt.study.start_session(body.participant_id)
+    except StudyError as exc:
+        raise _http(exc) from exc
+
+
+@router.get("/sessions")
+def sessions(rt: RuntimeDep) -> list[dict[str, Any]]:
+    """Every session, in short."""
+    return rt.study.sessions()
+
+
+@router.get("/sessions/{session_id}")
+def session(session_id: int, rt: RuntimeDep) -> dict[str, Any]:
+    """The session as the panel shows it: the step, what to do now, the tablet, the log."""
+    try:
+        return rt.study.view(session_id)
+    except StudyError as exc:
+        raise _http(exc) from exc
+
+
+@router.post("/sessions/{session_id}/actions")
+def act(session_id: int, body: SessionAction, rt: RuntimeDep) -> dict[str, Any]:
+    """Apply one of the runner's actions; 409 with the reason when it is not possible now."""
+    try:
+        return rt.study.act(
+            session_id,
+            body.action,
+            reason=body.reason,
+            success=body.success,
+            revision=body.revision,
+        )
+    except StudyError as exc:
+        raise _http(exc) from exc
+
+
+@router.post("/sessions/{session_id}/tablet")
+def pair_tablet(session_id: int, request: Request, rt: RuntimeDep) -> dict[str, Any]:
+    """A new tablet token for the session, as a URL and its QR code (SVG)."""
+    base = rt.settings.public_url or str(request.base_url)
+    try:
+        pairing = rt.study.pair_tablet(session_id, base)
+    except StudyError as exc:
+        raise _http(exc) from exc
+    qr = segno.make(pairing.url, error="m")
+    warning = None
+    if rt.settings.public_url is None and is_loopback(request.url.hostname or ""):
+        warning = (
+            "the panel was opened at a loopback address, which a tablet cannot reach: "
+            "serve with --host 0.0.0.0 (or set SOALAB_PUBLIC_URL) and open the panel at "
+            "this machine's network address"
+        )
+    return {
+        "session_id": pairing.session_id,
+        "url": pairing.url,
+        "qr_svg": qr.svg_inline(scale=5, border=2),
+        "warning": warning,
+    }
+
+
+TokenHeader = Annotated[str | None, Header(alias="authorization")]
+
+
+@tablet.get("/{session_id}/screen")
+def tablet_screen(session_id: int, rt: RuntimeDep, authorization: TokenHeader = None) -> Any:
+    """What the tablet shows now: one question set, or a neutral waiting screen."""
+    try:
+        return rt.study.tablet_screen(session_id, bearer(authorization))
+    except StudyError as exc:
+        raise _http(exc) from exc
+
+
+@tablet.post("/{session_id}/answers")
+def tablet_answers(
+    session_id: int, body: TabletAnswers, rt: RuntimeDep, authorization: TokenHeader = None
+) -> dict[str, Any]:
+    """Store one screen's answers; answered only once they are committed."""
+    try:
+        return rt.study.submit_answers(
+            session_id,
+            bearer(authorization),
+            body.screen_key,
+            body.instrument_hash,
+            body.answers,
+        )
+    except StudyError as exc:
+        raise _http(exc) from exc
