@@ -1,10 +1,27 @@
-"""Streaming export of the study database to CSV: trials, samples, events and a codebook.
+"""Streaming export of the study database to CSV, with a codebook of every column.
 
-``export_study(engine, out_dir)`` writes ``trials.csv``, ``samples.csv``,
-``events.csv`` and ``codebook.csv`` (one row per column of every file: file,
-column, type, unit, meaning). Each file is written as ``<name>.part`` and
-renamed when complete. Memory stays flat whatever the size: nothing reads a
-whole table.
+``export_study(engine, out_dir)`` writes, each as ``<name>.part`` renamed when
+complete:
+
+- ``participants.csv``: one row per participant: pseudonymous code, seed, plan
+  generator and version, and the demographics answers (raw, ``declined`` kept)
+  with the instrument's hash. The experimenter's ``notes`` are never exported.
+- ``sessions.csv``: one row per session with its participant's code (the
+  tablet token's hash is never exported).
+- ``trials.csv``: one row per trial: what was asked (phase, step, round,
+  position in the pair, the alpha condition ``alpha_mode`` + ``alpha_initial``,
+  delta, task, goal pose), what happened and the metrics, and the participant's code.
+- ``survey_responses.csv``: one row per answered item (long format): raw and
+  scored, instrument hash, item position, the participant's code.
+- ``perception.csv``: one row per perception round of every session: the
+  round's alphas (from the participant's plan), the accepted trial of each
+  position, the answer and whether it was correct.
+- ``events.csv``: every event, the study runner's (step actions, deviations) included.
+- ``samples.csv``: one row per control tick.
+- ``codebook.csv``: one row per column of every file: file, column, type, unit, meaning.
+
+Memory stays flat whatever the size: every file is written from a streaming
+cursor (rows fetched in chunks), never from a whole table in memory.
 
 CSV conventions (all files; the codebook repeats them):
 
@@ -18,8 +35,9 @@ CSV conventions (all files; the codebook repeats them):
 - times of day: ISO 8601 UTC, ``2026-05-09T07:35:25.123456Z``;
 - JSON columns: compact JSON text.
 
-``samples.csv`` rows are ordered by (trial_id, tick), as are the other files by
-id. The big file takes the fastest route each database has:
+``samples.csv`` rows are ordered by (trial_id, tick), ``perception.csv`` by
+(session_id, round), the other files by id. The big file takes the fastest
+route each database has:
 
 - SQLite: the ADBC SQLite driver reads blocks of rows (per trial, tick ranges)
   into Arrow record batches and ``pyarrow.csv`` formats them, both in C++ with
@@ -51,17 +69,37 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final
 
-from sqlalchemy import Boolean, Double, Engine, Integer, String, Table, select
+from sqlalchemy import (
+    Boolean,
+    Connection,
+    Double,
+    Engine,
+    Integer,
+    Select,
+    String,
+    Table,
+    case,
+    func,
+    select,
+)
 
 from backend.storage.db import json_dumps
 from backend.storage.models import (
     EVENT_COLUMNS,
+    EVENT_KINDS,
     SAMPLE_COLUMNS,
+    SESSION_COLUMNS,
+    SURVEY_RESPONSE_COLUMNS,
     TRIAL_COLUMNS,
     Event,
+    Participant,
     SampleRow,
+    StudySession,
+    SurveyResponse,
     Trial,
 )
+from backend.study.instruments import DEMOGRAPHICS, INSTRUMENTS, PERCEPTION
+from backend.study.plan import Plan, PlanError, load_plan
 
 log = logging.getLogger(__name__)
 
@@ -183,6 +221,168 @@ def _sample_codebook() -> list[CodebookEntry]:
     return out
 
 
+#: The trials.csv columns of the export before the study tables (their order is kept; the
+#: study's columns follow in table order, then ``participant_code``).
+_TRIAL_COLUMNS_BEFORE_STUDY: Final[tuple[str, ...]] = (
+    "id",
+    "task",
+    "goal",
+    "alpha_mode",
+    "alpha_initial",
+    "control_rate_hz",
+    "robot",
+    "settings",
+    "session_id",
+    "phase",
+    "step",
+    "started_at",
+    "ended_at",
+    "status",
+    "grasp_success",
+    "duration_s",
+    "path_length_m",
+    "alpha_mean",
+    "alpha_std",
+    "alpha_changes",
+    "theta_d_mean_rad",
+    "samples_count",
+)
+#: Columns of ``sessions`` never exported (the tablet's token, even hashed, is a credential).
+_SESSION_SECRET_COLUMNS: Final = frozenset({"tablet_token_sha256"})
+#: The demographics items, one participants.csv column each (the instrument's item ids).
+DEMOGRAPHIC_ITEMS: Final[tuple[str, ...]] = tuple(i.id for i in DEMOGRAPHICS.items)
+#: The perception test's comparison item ("Which trial had more assistance?").
+PERCEPTION_ITEM: Final = "more_assistance"
+assert PERCEPTION_ITEM in {i.id for i in PERCEPTION.items}
+
+#: The header of each exported file, in the order the files are written.
+FILE_COLUMNS: Final[dict[str, tuple[str, ...]]] = {
+    "participants.csv": (
+        "id",
+        "code",
+        "seed",
+        "plan_generator",
+        "plan_version",
+        "created_at",
+        *DEMOGRAPHIC_ITEMS,
+        "demographics_instrument_hash",
+    ),
+    "sessions.csv": (
+        *(c for c in SESSION_COLUMNS if c not in _SESSION_SECRET_COLUMNS),
+        "participant_code",
+    ),
+    "trials.csv": (
+        *_TRIAL_COLUMNS_BEFORE_STUDY,
+        *(c for c in TRIAL_COLUMNS if c not in _TRIAL_COLUMNS_BEFORE_STUDY),
+        "participant_code",
+    ),
+    "survey_responses.csv": (*SURVEY_RESPONSE_COLUMNS, "participant_code"),
+    "perception.csv": (
+        "session_id",
+        "participant_code",
+        "round",
+        "alpha_first",
+        "alpha_second",
+        "delta",
+        "trial_first_id",
+        "trial_second_id",
+        "answer",
+        "correct_answer",
+        "correct",
+    ),
+    "events.csv": EVENT_COLUMNS,
+    "samples.csv": SAMPLE_COLUMNS,
+    "codebook.csv": ("file", "column", "type", "unit", "meaning"),
+}
+
+_CODE_MEANING: Final = "participant's pseudonymous code (participants.csv code)"
+
+
+def _participant_codebook() -> list[CodebookEntry]:
+    f = "participants.csv"
+    out = [
+        _e(f, "id", "integer", "", "participant id (sessions.csv participant_id)"),
+        _e(f, "code", "string", "", "pseudonymous participant code (no name, no contact)"),
+        _e(f, "seed", "integer", "", "seed the participant's plan was drawn from"),
+        _e(f, "plan_generator", "string", "", "generator that drew the plan from the seed"),
+        _e(f, "plan_version", "integer", "", "version of the plan generator"),
+        _e(f, "created_at", "timestamp", "UTC", "enrolment time"),
+    ]
+    for item in DEMOGRAPHICS.items:
+        values = ", ".join(v for v in item.values)
+        out.append(
+            _e(
+                f,
+                item.id,
+                "string",
+                "",
+                f"demographics answer to “{item.text}”: {values} (declined = prefer not to "
+                "say); empty = not answered. From the participant's newest session with "
+                "demographics answers",
+            )
+        )
+    out.append(
+        _e(
+            f,
+            "demographics_instrument_hash",
+            "string",
+            "",
+            "hash of the demographics wording answered (survey_responses.csv "
+            "instrument_hash); empty = not answered",
+        )
+    )
+    return out
+
+
+def _session_codebook() -> list[CodebookEntry]:
+    f = "sessions.csv"
+    return [
+        _e(f, "id", "integer", "", "session id: one participant's run through their plan"),
+        _e(f, "participant_id", "integer", "", "participant (participants.csv id)"),
+        _e(f, "status", "string", "", "active or completed"),
+        _e(
+            f,
+            "step_index",
+            "integer",
+            "",
+            "index of the current step in the participant's plan, from 0 (the plan's "
+            "length once completed)",
+        ),
+        _e(
+            f,
+            "stage",
+            "string",
+            "",
+            "where the current step stands: ready, running, review, confirmed, "
+            "interrupted, awaiting_tablet or done",
+        ),
+        _e(f, "attempt", "integer", "count", "run of the current step, from 1"),
+        _e(f, "trial_id", "integer", "", "the current step's newest trial; empty = none"),
+        _e(
+            f,
+            "proposed_success",
+            "boolean",
+            "",
+            "grasp success the robot reported for that trial, awaiting the experimenter's "
+            "confirmation; empty = none",
+        ),
+        _e(f, "paused", "boolean", "", "the session is paused"),
+        _e(
+            f,
+            "unblinded",
+            "boolean",
+            "",
+            "the experimenter's view shows the hidden alpha (a logged deviation)",
+        ),
+        _e(f, "revision", "integer", "count", "transitions so far"),
+        _e(f, "tablet_paired_at", "timestamp", "UTC", "tablet paired; empty = not paired"),
+        _e(f, "started_at", "timestamp", "UTC", "session start"),
+        _e(f, "updated_at", "timestamp", "UTC", "last transition"),
+        _e(f, "ended_at", "timestamp", "UTC", "session end; empty while active"),
+        _e(f, "participant_code", "string", "", _CODE_MEANING),
+    ]
+
+
 def _trial_codebook() -> list[CodebookEntry]:
     f = "trials.csv"
     return [
@@ -194,15 +394,42 @@ def _trial_codebook() -> list[CodebookEntry]:
             "alpha_mode",
             "string",
             "",
-            "fixed (alpha set by the protocol) or dial (participant's dial)",
+            "alpha condition, with alpha_initial: fixed (alpha set by the protocol, "
+            "alpha_initial throughout) or dial (participant's dial, starting at alpha_initial)",
         ),
-        _e(f, "alpha_initial", "float", "1", "alpha at the start of the trial, in [0, 1]"),
+        _e(
+            f,
+            "alpha_initial",
+            "float",
+            "1",
+            "alpha condition, with alpha_mode: the fixed alpha, or where the dial starts; "
+            "in [0, 1]",
+        ),
         _e(f, "control_rate_hz", "float", "Hz", "control loop rate"),
         _e(f, "robot", "string", "", "robot driver name"),
         _e(f, "settings", "json", "", "every setting in force for the trial"),
-        _e(f, "session_id", "integer", "", "study session (empty until the protocol tables exist)"),
-        _e(f, "phase", "string", "", "study protocol phase"),
-        _e(f, "step", "string", "", "study protocol step"),
+        _e(
+            f,
+            "session_id",
+            "integer",
+            "",
+            "study session (sessions.csv id); empty = trial started by hand, outside a session",
+        ),
+        _e(
+            f,
+            "phase",
+            "string",
+            "",
+            "study protocol phase: demographics, teleop_training, assist_training, "
+            "perception, final_training or preference; empty outside a session",
+        ),
+        _e(
+            f,
+            "step",
+            "string",
+            "",
+            "study plan step id, e.g. perception/round-2/trial-1; empty outside a session",
+        ),
         _e(f, "started_at", "timestamp", "UTC", "wall-clock start"),
         _e(
             f,
@@ -217,7 +444,7 @@ def _trial_codebook() -> list[CodebookEntry]:
             "grasp_success",
             "boolean",
             "",
-            "object lifted (1), not (0), empty = no grasp verdict",
+            "object lifted (1), not (0), empty = no grasp verdict (the robot's verdict)",
         ),
         _e(f, "duration_s", "float", "s", "loop time from the first to the last sample"),
         _e(
@@ -244,6 +471,135 @@ def _trial_codebook() -> list[CodebookEntry]:
             "mean theta_d over the samples where it is defined (empty theta_d skipped)",
         ),
         _e(f, "samples_count", "integer", "count", "samples recorded"),
+        _e(f, "round", "integer", "", "perception test round, 1-5; empty outside the test"),
+        _e(
+            f,
+            "pair_position",
+            "integer",
+            "",
+            "position in the perception round's pair: 1 = first, 2 = second trial; "
+            "empty outside the test",
+        ),
+        _e(
+            f,
+            "delta",
+            "float",
+            "1",
+            "the perception round's Δ = |alpha of the first − alpha of the second trial|; "
+            "empty outside the test",
+        ),
+        _e(f, "alpha_shown", "boolean", "", "alpha was shown on the participant's display"),
+        _e(f, "data_collection", "boolean", "", "a recorded trial of the preference study"),
+        _e(
+            f,
+            "attempt",
+            "integer",
+            "count",
+            "run of this plan step, from 1 (repeats and re-runs after an interruption count up)",
+        ),
+        _e(
+            f,
+            "success_confirmed",
+            "boolean",
+            "",
+            "grasp success the experimenter accepted for the step, 1/0; empty = not "
+            "accepted (e.g. interrupted and re-run) or not a study trial",
+        ),
+        _e(f, "participant_code", "string", "", _CODE_MEANING + "; empty outside a session"),
+    ]
+
+
+def _survey_codebook() -> list[CodebookEntry]:
+    f = "survey_responses.csv"
+    items = "; ".join(f"{i.id}: {', '.join(it.id for it in i.items)}" for i in INSTRUMENTS.values())
+    return [
+        _e(f, "id", "integer", "", "response id (one answered item)"),
+        _e(f, "session_id", "integer", "", "session (sessions.csv id)"),
+        _e(
+            f,
+            "step",
+            "string",
+            "",
+            "plan step id of the survey, e.g. demographics/survey, perception/round-3/survey",
+        ),
+        _e(f, "round", "integer", "", "perception test round, 1-5; empty for demographics"),
+        _e(
+            f,
+            "trial_id",
+            "integer",
+            "",
+            "trial the answer is about (perception and soa: the round's second trial); "
+            "empty for demographics",
+        ),
+        _e(f, "instrument", "string", "", "questionnaire: " + ", ".join(INSTRUMENTS)),
+        _e(
+            f,
+            "instrument_hash",
+            "string",
+            "",
+            "first 16 hex digits of SHA-256 of the instrument's wording as shown "
+            "(any change of wording changes it)",
+        ),
+        _e(f, "item", "string", "", "item id, per instrument: " + items),
+        _e(f, "item_position", "integer", "", "position of the item on its screen, from 1"),
+        _e(
+            f,
+            "raw",
+            "string",
+            "",
+            "answer as given (the option's value): 1-5 for soa, first/second/equal for "
+            "perception, a category or declined for demographics",
+        ),
+        _e(
+            f,
+            "score",
+            "float",
+            "1",
+            "Likert score 1-5, reverse-coded items (soa intended) as 6 − raw; empty for "
+            "choice items and declined answers",
+        ),
+        _e(f, "answered_at", "timestamp", "UTC", "when the answer was saved"),
+        _e(f, "participant_code", "string", "", _CODE_MEANING),
+    ]
+
+
+def _perception_codebook() -> list[CodebookEntry]:
+    f = "perception.csv"
+    accepted = (
+        "trial the experimenter accepted for the step (success_confirmed set; the newest "
+        "attempt if several); empty = none yet"
+    )
+    return [
+        _e(f, "session_id", "integer", "", "session (sessions.csv id)"),
+        _e(f, "participant_code", "string", "", _CODE_MEANING),
+        _e(f, "round", "integer", "", "perception test round, 1-5, in plan order"),
+        _e(f, "alpha_first", "float", "1", "alpha of the round's first trial (the plan's)"),
+        _e(f, "alpha_second", "float", "1", "alpha of the round's second trial (the plan's)"),
+        _e(f, "delta", "float", "1", "Δ = |alpha_first − alpha_second|"),
+        _e(f, "trial_first_id", "integer", "", "first trial of the round: " + accepted),
+        _e(f, "trial_second_id", "integer", "", "second trial of the round: " + accepted),
+        _e(
+            f,
+            "answer",
+            "string",
+            "",
+            "“Which trial had more assistance?”: first, second or equal "
+            "(survey_responses.csv raw of perception more_assistance); empty = not answered",
+        ),
+        _e(
+            f,
+            "correct_answer",
+            "string",
+            "",
+            "first, second or equal: the trial with the higher alpha (equal when Δ = 0)",
+        ),
+        _e(
+            f,
+            "correct",
+            "boolean",
+            "",
+            "answer is correct_answer (1) or not (0); empty = not answered",
+        ),
     ]
 
 
@@ -252,6 +608,14 @@ def _event_codebook() -> list[CodebookEntry]:
     return [
         _e(f, "id", "integer", "", "event id (increasing in the order events were stored)"),
         _e(f, "trial_id", "integer", "", "trial, empty for events outside a trial"),
+        _e(
+            f,
+            "session_id",
+            "integer",
+            "",
+            "study session of the study runner's events (step actions, deviations, ...); "
+            "empty otherwise",
+        ),
         _e(f, "at", "timestamp", "UTC", "wall-clock time of the event"),
         _e(f, "t", "float", "s", "loop time of the event, empty when not from the loop"),
         _e(
@@ -259,8 +623,9 @@ def _event_codebook() -> list[CodebookEntry]:
             "kind",
             "string",
             "",
-            "alpha_change, button, grasp_start, grasp_result, estop, "
-            "stale_input, lease_change, input_rejected, trial_start, trial_end, ...",
+            ", ".join(EVENT_KINDS)
+            + ", ... (deviation: a re-run, skip, repeat or correction of the plan, with "
+            "its reason in detail)",
         ),
         _e(f, "detail", "json", "", "kind-specific details"),
     ]
@@ -277,20 +642,20 @@ def _codebook_codebook() -> list[CodebookEntry]:
     ]
 
 
-#: Every column of every exported file, in file and column order.
-CODEBOOK: Final[tuple[CodebookEntry, ...]] = (
-    *_trial_codebook(),
-    *_sample_codebook(),
-    *_event_codebook(),
-    *_codebook_codebook(),
-)
-#: The header of each exported file.
-FILE_COLUMNS: Final[dict[str, tuple[str, ...]]] = {
-    "trials.csv": TRIAL_COLUMNS,
-    "samples.csv": SAMPLE_COLUMNS,
-    "events.csv": EVENT_COLUMNS,
-    "codebook.csv": ("file", "column", "type", "unit", "meaning"),
+_CODEBOOK_PARTS: Final[dict[str, Callable[[], list[CodebookEntry]]]] = {
+    "participants.csv": _participant_codebook,
+    "sessions.csv": _session_codebook,
+    "trials.csv": _trial_codebook,
+    "survey_responses.csv": _survey_codebook,
+    "perception.csv": _perception_codebook,
+    "events.csv": _event_codebook,
+    "samples.csv": _sample_codebook,
+    "codebook.csv": _codebook_codebook,
 }
+#: Every column of every exported file, in file and column order.
+CODEBOOK: Final[tuple[CodebookEntry, ...]] = tuple(
+    e for name in FILE_COLUMNS for e in _CODEBOOK_PARTS[name]()
+)
 
 
 @dataclass
@@ -318,11 +683,13 @@ def export_study(
     workers: int = 2,
     block_rows: int = 16_384,
 ) -> ExportResult:
-    """Write trials.csv, samples.csv, events.csv and codebook.csv into ``out_dir``.
+    """Write every file of ``FILE_COLUMNS`` into ``out_dir`` (see the module docstring).
 
-    ``trial_ids`` limits the export to those trials (events outside any trial
-    are then left out). ``workers`` threads and ``block_rows`` rows per block
-    tune the SQLite route; ``progress`` gets a line now and then.
+    ``trial_ids`` limits the export to those trials: trials, samples and
+    events of those trials (events outside any trial are then left out), and
+    the sessions those trials belong to, with their participants, survey
+    responses and perception rounds. ``workers`` threads and ``block_rows``
+    rows per block tune the SQLite route; ``progress`` gets a line now and then.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -339,59 +706,359 @@ def export_study(
         if progress is not None:
             progress(f"{name}: {n:,} rows in {result.seconds[name]:.2f} s")
 
-    trials_t: Table = Trial.__table__  # type: ignore[assignment]
-    events_t: Table = Event.__table__  # type: ignore[assignment]
-    timed(
-        "trials.csv",
-        lambda p: _export_table(
-            engine, trials_t, p, None if ids is None else trials_t.c.id.in_(ids), [trials_t.c.id]
-        ),
-    )
-    name = engine.dialect.name
-    if name == "sqlite":
-        result.samples_route = "sqlite-adbc-arrow"
-        timed(
-            "samples.csv",
-            lambda p: export_samples_sqlite(
+    trials_t, events_t = _table(Trial), _table(Event)
+    sessions_t, survey_t = _table(StudySession), _table(SurveyResponse)
+    in_sessions = None if ids is None else _sessions_of_trials(ids)
+
+    def write_samples(path: Path) -> int:
+        name = engine.dialect.name
+        if name == "sqlite":
+            result.samples_route = "sqlite-adbc-arrow"
+            return export_samples_sqlite(
                 _sqlite_path(engine),
-                p,
+                path,
                 trial_ids=ids,
                 workers=workers,
                 block_rows=block_rows,
                 progress=progress,
-            ),
-        )
-    elif name == "postgresql":
-        result.samples_route = "postgresql-copy"
-        timed("samples.csv", lambda p: export_samples_postgres(engine, p, trial_ids=ids))
-    else:
+            )
+        if name == "postgresql":
+            result.samples_route = "postgresql-copy"
+            return export_samples_postgres(engine, path, trial_ids=ids)
         result.samples_route = "python-csv"
-        samples_t: Table = SampleRow.__table__  # type: ignore[assignment]
-        timed(
-            "samples.csv",
-            lambda p: _export_table(
-                engine,
-                samples_t,
-                p,
-                None if ids is None else samples_t.c.trial_id.in_(ids),
-                [samples_t.c.trial_id, samples_t.c.tick],
-            ),
+        samples_t = _table(SampleRow)
+        return _export_table(
+            engine,
+            samples_t,
+            path,
+            None if ids is None else samples_t.c.trial_id.in_(ids),
+            [samples_t.c.trial_id, samples_t.c.tick],
         )
-    timed(
-        "events.csv",
-        lambda p: _export_table(
+
+    writers: dict[str, Callable[[Path], int]] = {
+        "participants.csv": lambda p: _export_select(
+            engine, _participants_select(in_sessions), "participants.csv", p
+        ),
+        "sessions.csv": lambda p: _export_select(
+            engine,
+            _sessions_select(None if in_sessions is None else sessions_t.c.id.in_(in_sessions)),
+            "sessions.csv",
+            p,
+        ),
+        "trials.csv": lambda p: _export_select(
+            engine,
+            _trials_select(None if ids is None else trials_t.c.id.in_(ids)),
+            "trials.csv",
+            p,
+        ),
+        "survey_responses.csv": lambda p: _export_select(
+            engine,
+            _survey_select(None if in_sessions is None else survey_t.c.session_id.in_(in_sessions)),
+            "survey_responses.csv",
+            p,
+        ),
+        "perception.csv": lambda p: _export_perception(
+            engine, p, None if in_sessions is None else sessions_t.c.id.in_(in_sessions)
+        ),
+        "events.csv": lambda p: _export_table(
             engine,
             events_t,
             p,
             None if ids is None else events_t.c.trial_id.in_(ids),
             [events_t.c.id],
         ),
-    )
-    timed("codebook.csv", _write_codebook)
+        "samples.csv": write_samples,
+        "codebook.csv": _write_codebook,
+    }
+    assert list(writers) == list(FILE_COLUMNS)
+    for name, write in writers.items():
+        timed(name, write)
     return result
 
 
-# -- generic route (trials, events; samples on other databases) -------------------------
+# -- generic route (every file but samples; samples on other databases) -------------------
+
+
+def _table(model: type[Any]) -> Table:
+    """The ``Table`` of a declarative model (typed for mypy)."""
+    table: Table = model.__table__
+    return table
+
+
+def _sessions_of_trials(trial_ids: Sequence[int]) -> Select[Any]:
+    """The ids of the sessions the trials ``trial_ids`` belong to (a subquery)."""
+    trials_t = _table(Trial)
+    return select(trials_t.c.session_id).where(
+        trials_t.c.id.in_(trial_ids), trials_t.c.session_id.is_not(None)
+    )
+
+
+def _participants_select(in_sessions: Select[Any] | None) -> Select[Any]:
+    """participants.csv: each participant with the demographics of their newest session.
+
+    The demographics answers are pivoted in SQL (one column per item), from the
+    newest of the participant's sessions that has any demographics answer.
+    ``in_sessions`` (a subquery of session ids) limits it to those sessions'
+    participants.
+    """
+    p, s, sr = _table(Participant), _table(StudySession), _table(SurveyResponse)
+    is_demographics = sr.c.instrument == DEMOGRAPHICS.id
+    newest = (
+        select(s.c.participant_id, func.max(sr.c.session_id).label("session_id"))
+        .select_from(sr.join(s, s.c.id == sr.c.session_id))
+        .where(is_demographics)
+        .group_by(s.c.participant_id)
+        .subquery("demographics_session")
+    )
+    answers = (
+        select(
+            sr.c.session_id,
+            *(
+                func.max(case((sr.c.item == item, sr.c.raw))).label(item)
+                for item in DEMOGRAPHIC_ITEMS
+            ),
+            func.max(sr.c.instrument_hash).label("demographics_instrument_hash"),
+        )
+        .where(is_demographics)
+        .group_by(sr.c.session_id)
+        .subquery("demographics")
+    )
+    stmt = (
+        select(
+            p.c.id,
+            p.c.code,
+            p.c.seed,
+            p.c.plan_generator,
+            p.c.plan_version,
+            p.c.created_at,
+            *(answers.c[item] for item in DEMOGRAPHIC_ITEMS),
+            answers.c.demographics_instrument_hash,
+        )
+        .select_from(
+            p.outerjoin(newest, newest.c.participant_id == p.c.id).outerjoin(
+                answers, answers.c.session_id == newest.c.session_id
+            )
+        )
+        .order_by(p.c.id)
+    )
+    if in_sessions is not None:
+        stmt = stmt.where(p.c.id.in_(select(s.c.participant_id).where(s.c.id.in_(in_sessions))))
+    return stmt
+
+
+def _sessions_select(where: Any) -> Select[Any]:
+    """sessions.csv: every session column but the token's hash, with the participant's code."""
+    s, p = _table(StudySession), _table(Participant)
+    cols = [s.c[name] for name in FILE_COLUMNS["sessions.csv"][:-1]]
+    stmt = (
+        select(*cols, p.c.code.label("participant_code"))
+        .select_from(s.outerjoin(p, p.c.id == s.c.participant_id))
+        .order_by(s.c.id)
+    )
+    return stmt if where is None else stmt.where(where)
+
+
+def _trials_select(where: Any) -> Select[Any]:
+    """trials.csv: every trial column, with the code of the session's participant."""
+    t, s, p = _table(Trial), _table(StudySession), _table(Participant)
+    cols = [t.c[name] for name in FILE_COLUMNS["trials.csv"][:-1]]
+    stmt = (
+        select(*cols, p.c.code.label("participant_code"))
+        .select_from(
+            t.outerjoin(s, s.c.id == t.c.session_id).outerjoin(p, p.c.id == s.c.participant_id)
+        )
+        .order_by(t.c.id)
+    )
+    return stmt if where is None else stmt.where(where)
+
+
+def _survey_select(where: Any) -> Select[Any]:
+    """survey_responses.csv: every response column, with the participant's code."""
+    sr, s, p = _table(SurveyResponse), _table(StudySession), _table(Participant)
+    stmt = (
+        select(*sr.columns, p.c.code.label("participant_code"))
+        .select_from(
+            sr.outerjoin(s, s.c.id == sr.c.session_id).outerjoin(p, p.c.id == s.c.participant_id)
+        )
+        .order_by(sr.c.id)
+    )
+    return stmt if where is None else stmt.where(where)
+
+
+def _export_select(
+    engine: Engine, stmt: Select[Any], name: str, path: Path, chunk_rows: int = 5000
+) -> int:
+    """Write the rows of ``stmt`` (whose columns are file ``name``'s header) to ``path``.
+
+    The rows are fetched ``chunk_rows`` at a time (a server-side cursor on PostgreSQL).
+    """
+    header = tuple(stmt.selected_columns.keys())
+    if header != FILE_COLUMNS[name]:  # pragma: no cover - a programming error
+        raise AssertionError(f"{name}: query gives {header}, header is {FILE_COLUMNS[name]}")
+    n = 0
+    with engine.connect() as conn, path.open("w", newline="", encoding="utf-8") as f:
+        w = csv.writer(f, lineterminator="\n")
+        w.writerow(header)
+        result = conn.execution_options(stream_results=True, yield_per=chunk_rows).execute(stmt)
+        for rows in result.partitions():
+            w.writerows([[format_value(v) for v in row] for row in rows])
+            n += len(rows)
+    return n
+
+
+@dataclass(frozen=True)
+class _RoundSteps:
+    """One perception round of a plan and the ids of its steps (None when the plan lacks one)."""
+
+    round: int
+    alpha_first: float
+    alpha_second: float
+    delta: float
+    correct_answer: str
+    first_step: str | None
+    second_step: str | None
+    survey_step: str | None
+
+
+def _plan_rounds(plan: Plan) -> list[_RoundSteps]:
+    """The perception rounds of ``plan`` with their trial and survey step ids, in round order."""
+    trial_steps: dict[tuple[int, int], str] = {}
+    survey_steps: dict[int, str] = {}
+    for step in plan.steps:
+        if step.round is None:
+            continue
+        if step.kind == "trial" and step.pair_position is not None:
+            trial_steps[(step.round, step.pair_position)] = step.id
+        elif step.kind == "survey" and PERCEPTION.id in step.instruments:
+            survey_steps[step.round] = step.id
+    return [
+        _RoundSteps(
+            round=r.round,
+            alpha_first=r.alpha_first,
+            alpha_second=r.alpha_second,
+            delta=r.delta,
+            correct_answer=r.correct_answer,
+            first_step=trial_steps.get((r.round, 1)),
+            second_step=trial_steps.get((r.round, 2)),
+            survey_step=survey_steps.get(r.round),
+        )
+        for r in sorted(plan.perception_rounds, key=lambda r: r.round)
+    ]
+
+
+def _accepted_trials(
+    conn: Connection, session_ids: Sequence[int], steps: set[str]
+) -> dict[tuple[int, str], int]:
+    """{(session_id, step): the accepted trial} among ``steps`` of the sessions.
+
+    Accepted: ``success_confirmed`` set; of several, the newest attempt (then the newest id).
+    """
+    if not session_ids or not steps:
+        return {}
+    t = _table(Trial)
+    stmt = (
+        select(t.c.session_id, t.c.step, t.c.id)
+        .where(
+            t.c.session_id.in_(session_ids),
+            t.c.step.in_(sorted(steps)),
+            t.c.success_confirmed.is_not(None),
+        )
+        .order_by(t.c.session_id, t.c.step, func.coalesce(t.c.attempt, 0).desc(), t.c.id.desc())
+    )
+    out: dict[tuple[int, str], int] = {}
+    for session_id, step, trial_id in conn.execute(stmt):
+        out.setdefault((int(session_id), str(step)), int(trial_id))
+    return out
+
+
+def _perception_answers(
+    conn: Connection, session_ids: Sequence[int], steps: set[str]
+) -> dict[tuple[int, str], str]:
+    """{(session_id, survey step): raw answer of the comparison item} of the sessions."""
+    if not session_ids or not steps:
+        return {}
+    sr = _table(SurveyResponse)
+    stmt = select(sr.c.session_id, sr.c.step, sr.c.raw).where(
+        sr.c.session_id.in_(session_ids),
+        sr.c.step.in_(sorted(steps)),
+        sr.c.instrument == PERCEPTION.id,
+        sr.c.item == PERCEPTION_ITEM,
+    )
+    return {(int(sid), str(step)): str(raw) for sid, step, raw in conn.execute(stmt)}
+
+
+def _session_rounds(session_id: int, plan_json: Any) -> list[_RoundSteps]:
+    """The perception rounds of a session's stored plan (none, logged, if it cannot be read)."""
+    if plan_json is None:
+        return []
+    try:
+        return _plan_rounds(load_plan(plan_json))
+    except PlanError as exc:
+        log.warning("perception.csv: session %s left out: %s", session_id, exc)
+        return []
+
+
+def _export_perception(engine: Engine, path: Path, where: Any, chunk_sessions: int = 200) -> int:
+    """perception.csv: one row per round of every session, from its plan and the database.
+
+    Sessions are read ``chunk_sessions`` at a time; for each chunk one query finds
+    the accepted trials and one the answers, on a second connection (the
+    first one is streaming the sessions).
+    """
+    s, p = _table(StudySession), _table(Participant)
+    stmt = (
+        select(s.c.id, p.c.code, p.c.plan)
+        .select_from(s.outerjoin(p, p.c.id == s.c.participant_id))
+        .order_by(s.c.id)
+    )
+    if where is not None:
+        stmt = stmt.where(where)
+    n = 0
+    with (
+        engine.connect() as conn,
+        engine.connect() as lookup,
+        path.open("w", newline="", encoding="utf-8") as f,
+    ):
+        w = csv.writer(f, lineterminator="\n")
+        w.writerow(FILE_COLUMNS["perception.csv"])
+        result = conn.execution_options(stream_results=True, yield_per=chunk_sessions).execute(stmt)
+        for part in result.partitions():
+            sessions = [
+                (int(sid), code, _session_rounds(int(sid), plan)) for sid, code, plan in part
+            ]
+            session_ids = [sid for sid, _, rounds in sessions if rounds]
+            trial_steps = {
+                step
+                for _, _, rounds in sessions
+                for r in rounds
+                for step in (r.first_step, r.second_step)
+                if step is not None
+            }
+            survey_steps = {
+                r.survey_step for _, _, rounds in sessions for r in rounds if r.survey_step
+            }
+            accepted = _accepted_trials(lookup, session_ids, trial_steps)
+            answers = _perception_answers(lookup, session_ids, survey_steps)
+            lookup.rollback()  # end the lookup's read transaction between chunks
+            for sid, code, rounds in sessions:
+                for r in rounds:
+                    answer = None if r.survey_step is None else answers.get((sid, r.survey_step))
+                    row = (
+                        sid,
+                        code,
+                        r.round,
+                        r.alpha_first,
+                        r.alpha_second,
+                        r.delta,
+                        None if r.first_step is None else accepted.get((sid, r.first_step)),
+                        None if r.second_step is None else accepted.get((sid, r.second_step)),
+                        answer,
+                        r.correct_answer,
+                        None if answer is None else answer == r.correct_answer,
+                    )
+                    w.writerow([format_value(v) for v in row])
+                    n += 1
+    return n
 
 
 def format_value(value: Any) -> str:  # noqa: PLR0911

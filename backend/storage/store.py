@@ -206,7 +206,7 @@ class DatabaseTrialStore:
     def export(
         self, out_dir: str | os.PathLike[str], progress: Callable[[str], None] | None = None
     ) -> dict[str, int]:
-        """Write trials.csv, samples.csv, events.csv and codebook.csv; rows per file.
+        """Write every table of the study as CSV, with codebook.csv; rows per file.
 
         Flushes the writer first, so everything recorded so far is exported.
         """

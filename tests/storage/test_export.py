@@ -1,4 +1,8 @@
-"""CSV export: the four files, headers, codebook coverage, exact values, flat memory."""
+"""CSV export: every file, headers, codebook coverage, exact values, flat memory.
+
+The study files (participants, sessions, survey responses, perception) are
+checked with a study in ``test_export_study.py``.
+"""
 
 from __future__ import annotations
 
@@ -56,7 +60,7 @@ def _fill(engine, n_per_trial=(300, 5)):
     return recorded
 
 
-def test_export_writes_four_files_with_headers_row_counts_and_a_complete_codebook(engine, tmp_path):
+def test_export_writes_every_file_with_headers_row_counts_and_a_complete_codebook(engine, tmp_path):
     recorded = _fill(engine)
     result = export_study(engine, tmp_path / "out")
     assert set(result.rows) == set(FILE_COLUMNS)
@@ -68,11 +72,15 @@ def test_export_writes_four_files_with_headers_row_counts_and_a_complete_codeboo
     assert not list((tmp_path / "out").glob("*.part"))
     assert result.rows["samples.csv"] == sum(len(s) for s in recorded.values())
     assert result.rows["trials.csv"] == 2 and result.rows["events.csv"] == 3
+    assert result.rows["participants.csv"] == result.rows["sessions.csv"] == 0
+    assert result.rows["survey_responses.csv"] == result.rows["perception.csv"] == 0
     codebook = _read(tmp_path / "out" / "codebook.csv")
     described = {(r[0], r[1]) for r in codebook[1:]}
     wanted = {(f, c) for f, cols in FILE_COLUMNS.items() for c in cols}
     assert described == wanted
     assert len(codebook) - 1 == len(CODEBOOK) == len(wanted)
+    for name, columns in FILE_COLUMNS.items():
+        assert tuple(r[1] for r in codebook[1:] if r[0] == name) == columns, name
     units = {(r[0], r[1]): r[3] for r in codebook[1:]}
     assert units[("samples.csv", "t")] == "s" and units[("samples.csv", "theta_d")] == "rad"
     meaning = {(r[0], r[1]): r[4] for r in codebook[1:]}

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import pytest
 
+from backend.storage.export import CODEBOOK
 from backend.storage.store import DatabaseTrialStore, StorageError
 from backend.storage.writer import WriterClosedError
 from tests.storage._helpers import make_sample
@@ -48,11 +49,15 @@ def test_a_trial_through_the_store(db_url, tmp_path):
         assert store.get_trial(trial_id + 1) is None
         counts = store.export(tmp_path / "export")
         assert counts == {
+            "participants.csv": 0,
+            "sessions.csv": 0,
             "trials.csv": 1,
-            "samples.csv": 250,
+            "survey_responses.csv": 0,
+            "perception.csv": 0,
             "events.csv": 3,
-            "codebook.csv": 83,
-        }  # one row per exported column
+            "samples.csv": 250,
+            "codebook.csv": len(CODEBOOK),
+        }  # the codebook: one row per exported column
         assert store.label.startswith(store.engine.dialect.name)
     finally:
         assert store.close()
