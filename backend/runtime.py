@@ -79,6 +79,7 @@ class Runtime:
                 self.settings,
                 host=self.settings.viser_host,
                 show_alpha=lambda: self.service.alpha_shown,
+                alpha_blind=lambda: self.service.blind,
             )
         except BaseException:
             self.service.shutdown()

@@ -7,20 +7,7 @@
   const deg = (rad) => (rad === null || rad === undefined ? "–" : (rad * 180 / Math.PI).toFixed(1));
   let tasks = [];
 
-  async function api(method, path, body) {
-    const res = await fetch(path, {
-      method,
-      headers: body ? { "Content-Type": "application/json" } : {},
-      body: body ? JSON.stringify(body) : undefined,
-    });
-    const text = await res.text();
-    const data = text ? JSON.parse(text) : null;
-    if (!res.ok) {
-      const detail = data && data.detail;
-      throw new Error(typeof detail === "string" ? detail : JSON.stringify(detail || res.statusText));
-    }
-    return data;
-  }
+  const api = window.SoaApi.api;
 
   function say(text, ok = false) {
     const el = $("message");
@@ -81,7 +68,7 @@
     badge.className = "badge " + s.state;
     $("estop-release").hidden = !s.estop;
     $("l-trial").textContent = s.trial ? `#${s.trial.id} ${s.trial.task}/${s.trial.goal} ${fmt(s.trial.elapsed_s, 1)} s` : `idle (${s.task}/${s.goal})`;
-    $("l-alpha").textContent = fmt(s.alpha, 2);
+    $("l-alpha").textContent = s.alpha_blinded ? "blind (perception test)" : fmt(s.alpha, 2);
     $("l-tcp").textContent = s.p_tcp ? s.p_tcp.map((v) => fmt(v, 3)).join(", ") : "–";
     $("l-theta").textContent = deg(s.theta_d_rad);
     $("l-theta-mean").textContent = s.trial ? deg(s.trial.theta_d_mean_rad) : "–";
@@ -109,10 +96,11 @@
     body.innerHTML = "";
     for (const t of rows) {
       const tr = document.createElement("tr");
-      const alpha = t.alpha_mode === "fixed" ? fmt(t.alpha_initial, 2) : `dial ${fmt(t.alpha_initial, 2)}`;
+      const alpha = t.blinded ? "blind" : t.alpha_mode === "fixed" ? fmt(t.alpha_initial, 2) : `dial ${fmt(t.alpha_initial, 2)}`;
       const cells = [t.id, t.task, t.goal, alpha, t.status,
         t.grasp_success === null ? "–" : (t.grasp_success ? "yes" : "no"),
-        fmt(t.duration_s, 1), fmt(t.path_length_m, 3), fmt(t.alpha_mean, 2), t.alpha_changes ?? "–",
+        fmt(t.duration_s, 1), fmt(t.path_length_m, 3), t.blinded ? "blind" : fmt(t.alpha_mean, 2),
+        t.blinded ? "blind" : (t.alpha_changes ?? "–"),
         deg(t.theta_d_mean_rad)];
       for (const c of cells) { const td = document.createElement("td"); td.textContent = c; tr.appendChild(td); }
       body.appendChild(tr);
@@ -190,7 +178,7 @@
   }
 
   // --- start ----------------------------------------------------------------------------------
-  guarded(async () => {
+  window.SoaApi.ready.then(() => guarded(async () => {
     const [health, taskList, mappings] = await Promise.all([
       api("GET", "/api/health"), api("GET", "/api/tasks"), api("GET", "/api/gamepad-mappings"),
     ]);
@@ -210,5 +198,5 @@
     refreshTrials();
     // A finished trial's metrics are stored a moment after it ends: keep the list fresh.
     setInterval(() => refreshTrials().catch(() => {}), 2000);
-  });
+  }));
 })();

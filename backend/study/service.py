@@ -271,6 +271,8 @@ class StudyService:
         plan, state = row.plan, row.state
         step = runner.current_step(plan, state)
         actions = runner.allowed_actions(plan, state)
+        if not (state.unblinded or (step is not None and step.phase == "perception")):
+            actions = [a for a in actions if a != "unblind"]  # only where α is blind
         if state.stage == "running" and not state.paused:
             actions.insert(0, "stop_trial")
         done_steps = {

@@ -116,7 +116,9 @@ class ViewProcess:
     Make one with :meth:`start` (for a control service) or :meth:`open` (just the
     process; feed it with :meth:`publish`). ``show_alpha`` (a bool, or a callable
     read at each published frame, on the control thread: keep it trivial) says
-    whether the participant sees alpha.
+    whether the participant sees alpha; ``alpha_blind`` (likewise) withholds alpha
+    from both views (the perception test, for a blind experimenter): the frame
+    then carries no alpha at all.
     """
 
     def __init__(
@@ -139,6 +141,7 @@ class ViewProcess:
         self.rate_hz = rate_hz
         self.publish_every = publish_every
         self.show_alpha: bool | Callable[[], bool] = True
+        self.alpha_blind: bool | Callable[[], bool] = False
         #: Published frames that raised (logged, first few; the control thread carries on).
         self.publish_errors = 0
         self._conn = conn
@@ -247,6 +250,7 @@ class ViewProcess:
         *,
         host: str = DEFAULT_HOST,
         show_alpha: bool | Callable[[], bool] = True,
+        alpha_blind: bool | Callable[[], bool] = False,
         publish_every: int | None = None,
         nice: int = 5,
         start_timeout_s: float = START_TIMEOUT_S,
@@ -273,6 +277,7 @@ class ViewProcess:
             start_timeout_s=start_timeout_s,
         )
         view.show_alpha = show_alpha
+        view.alpha_blind = alpha_blind
         view.follow(twin, loop)
         service.add_tick_listener(view.on_tick)
         return view
@@ -315,6 +320,9 @@ class ViewProcess:
             show = self.show_alpha
             if callable(show):
                 show = show()
+            blind = self.alpha_blind
+            if callable(blind):
+                blind = blind()
             data = twin.data
             goal = _NAN3 if p_goal is None else p_goal
             if sample is None:
@@ -323,6 +331,8 @@ class ViewProcess:
             else:
                 alpha, p_tcp = sample.alpha, sample.p_tcp
                 a_user, a_robot, a_out = sample.a_user, sample.a_robot, sample.a_out
+            if blind:
+                alpha = math.nan
             return self.channel.write(
                 task_index=self._task_index.get(twin.task, -1),
                 xpos=data.xpos,

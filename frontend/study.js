@@ -1,0 +1,218 @@
+// The study part of the panel: enrol participants, run a session step by step, pair the tablet.
+"use strict";
+
+(() => {
+  const api = window.SoaApi.api;
+  const $ = (id) => document.getElementById(id);
+  const STORAGE_KEY = "soalab.session";
+  let sessionId = Number(localStorage.getItem(STORAGE_KEY)) || null;
+  let view = null;
+  let busy = false;
+
+  function say(text, ok = false) {
+    const el = $("study-message");
+    el.textContent = text;
+    el.className = "message" + (ok ? " ok" : "");
+  }
+
+  async function guarded(fn) {
+    if (busy) return;
+    busy = true;
+    try { await fn(); } catch (err) { say(err.message); } finally { busy = false; }
+  }
+
+  const el = (tag, props = {}, ...children) => {
+    const node = Object.assign(document.createElement(tag), props);
+    for (const c of children) node.append(c);
+    return node;
+  };
+
+  // --- participants ------------------------------------------------------------------------
+  async function refreshParticipants() {
+    const rows = await api("GET", "/api/participants");
+    const body = $("participants");
+    body.innerHTML = "";
+    for (const p of rows) {
+      const active = p.sessions.find((s) => s.status === "active");
+      const button = el("button", {
+        textContent: active ? `Open session ${active.id}` : "Start session",
+        className: "small",
+      });
+      button.dataset.testid = `participant-${p.code}`;
+      button.addEventListener("click", () => guarded(async () => {
+        if (active) { openSession(active.id); return; }
+        const s = await api("POST", "/api/sessions", { participant_id: p.id });
+        openSession(s.id);
+        say(`session ${s.id} started for ${p.code}`, true);
+        await refreshParticipants();
+      }));
+      const done = p.sessions.filter((s) => s.status === "completed").length;
+      body.append(el("tr", {},
+        el("td", { textContent: p.code }), el("td", { textContent: String(p.seed) }),
+        el("td", { textContent: done ? `${done} completed` : "–" }), el("td", {}, button)));
+    }
+  }
+
+  $("enrol-form").addEventListener("submit", (ev) => {
+    ev.preventDefault();
+    guarded(async () => {
+      const seed = $("enrol-seed").value.trim();
+      const p = await api("POST", "/api/participants", {
+        code: $("enrol-code").value.trim(),
+        seed: seed === "" ? null : Number(seed),
+        notes: $("enrol-notes").value,
+      });
+      $("enrol-form").reset();
+      say(`enrolled ${p.code} (seed ${p.seed}, plan v${p.plan_version}, ${p.steps_total} steps)`, true);
+      await refreshParticipants();
+    });
+  });
+
+  // --- the session -------------------------------------------------------------------------
+  function openSession(id) {
+    sessionId = id;
+    localStorage.setItem(STORAGE_KEY, String(id));
+    $("qr").innerHTML = "";
+    $("pair-url").textContent = "";
+    refreshSession();
+  }
+
+  const LABELS = {
+    continue: "Continue", start_trial: "Start trial", stop_trial: "Stop trial",
+    repeat: "Repeat this trial", rerun: "Re-run trial…", skip: "Skip step…", pause: "Pause",
+    resume: "Resume", unblind: "Unblind α…", blind: "Blind α again",
+  };
+  const NEEDS_REASON = new Set(["rerun", "skip", "unblind"]);
+
+  async function act(action, extra = {}) {
+    const body = { action, revision: view.revision, ...extra };
+    if (NEEDS_REASON.has(action)) {
+      const reason = $("reason").value.trim();
+      if (!reason) {
+        $("reason").focus();
+        throw new Error(`"${LABELS[action].replace("…", "")}" needs a reason: type it in the reason box`);
+      }
+      body.reason = reason;
+    }
+    view = await api("POST", `/api/sessions/${sessionId}/actions`, body);
+    if (NEEDS_REASON.has(action)) $("reason").value = "";
+    say(`${action.replace("_", " ")}: done`, true);
+    render();
+  }
+
+  function actionButtons(actions) {
+    const box = $("actions");
+    box.innerHTML = "";
+    for (const a of actions) {
+      if (a === "confirm") {
+        for (const [label, success] of [["Grasp succeeded", true], ["Grasp failed", false]]) {
+          const b = el("button", { textContent: label, className: success ? "primary" : "" });
+          b.dataset.testid = `act-confirm-${success ? "yes" : "no"}`;
+          b.addEventListener("click", () => guarded(() => act("confirm", { success })));
+          box.append(b);
+        }
+        continue;
+      }
+      const b = el("button", { textContent: LABELS[a] || a });
+      b.dataset.testid = `act-${a}`;
+      if (a === "continue" || a === "start_trial") b.className = "primary";
+      if (a === "stop_trial") b.className = "danger";
+      b.addEventListener("click", () => guarded(() => act(a)));
+      box.append(b);
+    }
+    $("reason-row").hidden = !actions.some((a) => NEEDS_REASON.has(a));
+  }
+
+  function describeTrial(step) {
+    if (step.kind !== "trial") return "";
+    const parts = [`${step.task} · ${step.goal}`];
+    if (step.round) parts.push(`round ${step.round}, trial ${step.pair_position === 1 ? "A" : "B"}`);
+    if (step.blinded) parts.push("α blind");
+    else if (step.alpha_mode === "dial") parts.push(`dial from ${step.alpha}`);
+    else parts.push(`α fixed ${step.alpha}`);
+    parts.push(step.show_alpha ? "α bar shown" : "α bar hidden");
+    if (step.repeatable) parts.push("repeatable");
+    if (step.data_collection) parts.push("recorded");
+    return parts.join(" · ");
+  }
+
+  function render() {
+    const card = $("session");
+    if (!view) { card.hidden = true; return; }
+    card.hidden = false;
+    $("s-title").textContent = `Session ${view.id} · participant ${view.participant_code}`;
+    $("s-progress").textContent = view.status === "completed" ? "completed"
+      : `step ${view.step_number} of ${view.steps_total} · ${view.phase_title}` +
+        (view.attempt > 1 ? ` · attempt ${view.attempt}` : "") + (view.paused ? " · PAUSED" : "");
+    $("s-stage").textContent = view.stage;
+    $("s-stage").className = "badge stage-" + view.stage;
+    const g = view.guidance;
+    $("s-headline").textContent = g.headline;
+    const step = view.step;
+    $("s-step").textContent = step ? step.title : "";
+    $("s-trial").textContent = step ? describeTrial(step) : "";
+    $("s-script").hidden = !(g.script);
+    $("s-script-text").textContent = g.script || "";
+    $("s-placement").textContent = g.placement || "";
+    $("s-proposal").textContent = g.proposal || "";
+    $("s-blind").textContent = view.unblinded ? "α unblinded for the experimenter" : "";
+    actionButtons(view.actions);
+    const t = view.tablet;
+    const screen = t.screen ? ` · screen ${t.screen.answered + (t.screen.waiting_for ? 1 : 0)} of ${t.screen.total}` +
+      (t.screen.waiting_for ? ` (waiting for "${t.screen.waiting_for}")` : "") : "";
+    $("tablet-status").textContent = !t.paired ? "not paired"
+      : `paired · last seen ${t.last_seen_s === null ? "never" : t.last_seen_s + " s ago"}${screen}`;
+    const outline = $("outline");
+    outline.innerHTML = "";
+    for (const s of view.outline) {
+      const li = el("li", { textContent: s.title, className: "step-" + s.state });
+      if (s.state === "current") li.setAttribute("aria-current", "step");
+      outline.append(li);
+    }
+    const current = outline.querySelector(".step-current");
+    if (current && $("outline-box").dataset.follow !== "off") current.scrollIntoView({ block: "nearest" });
+    const log = $("s-events");
+    log.innerHTML = "";
+    for (const e of view.events.slice(0, 12)) {
+      const d = e.detail || {};
+      const what = e.kind === "deviation" ? `DEVIATION ${d.deviation}` : (d.action || e.kind);
+      const why = d.reason ? ` — ${d.reason}` : "";
+      log.append(el("li", { textContent: `${new Date(e.at).toLocaleTimeString()} ${what} ${d.step || ""}${why}` }));
+    }
+  }
+
+  async function refreshSession() {
+    if (!sessionId) { render(); return; }
+    try {
+      view = await api("GET", `/api/sessions/${sessionId}`);
+    } catch (err) {
+      if (err.status === 404) { sessionId = null; localStorage.removeItem(STORAGE_KEY); view = null; }
+      throw err;
+    }
+    render();
+  }
+
+  $("pair").addEventListener("click", () => guarded(async () => {
+    const res = await api("POST", `/api/sessions/${sessionId}/tablet`);
+    $("qr").innerHTML = res.qr_svg;
+    const link = el("a", { href: res.url, textContent: res.url, target: "_blank", rel: "noopener" });
+    link.dataset.testid = "pair-link";
+    $("pair-url").innerHTML = "";
+    $("pair-url").append(link);
+    say(res.warning || "scan the code with the tablet (a new code replaces the old one)", !res.warning);
+    await refreshSession();
+  }));
+
+  $("close-session").addEventListener("click", () => {
+    sessionId = null; view = null; localStorage.removeItem(STORAGE_KEY); render();
+  });
+
+  window.soaStudy = { view: () => view, open: openSession };
+
+  window.SoaApi.ready.then(async () => {
+    await guarded(refreshParticipants);
+    if (sessionId) await guarded(refreshSession);
+    setInterval(() => { if (!busy && sessionId) refreshSession().catch(() => {}); }, 1000);
+    setInterval(() => { refreshParticipants().catch(() => {}); }, 5000);
+  });
+})();
