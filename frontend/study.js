@@ -100,7 +100,13 @@
     render();
   }
 
+  // Rebuilt only when something changed: a button must not be replaced under the finger.
+  const rendered = { actions: null, outline: null };
+
   function actionButtons(actions) {
+    const key = actions.join(",");
+    if (rendered.actions === key) return;
+    rendered.actions = key;
     const box = $("actions");
     box.innerHTML = "";
     for (const a of actions) {
@@ -162,6 +168,9 @@
       (t.screen.waiting_for ? ` (waiting for "${t.screen.waiting_for}")` : "") : "";
     $("tablet-status").textContent = !t.paired ? "not paired"
       : `paired · last seen ${t.last_seen_s === null ? "never" : t.last_seen_s + " s ago"}${screen}`;
+    const outlineKey = `${view.id}:${view.revision}`;
+    if (rendered.outline === outlineKey) return;
+    rendered.outline = outlineKey;
     const outline = $("outline");
     outline.innerHTML = "";
     for (const s of view.outline) {

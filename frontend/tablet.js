@@ -152,6 +152,8 @@ function renderItem(item, index) {
 
 function renderQuestion(screen) {
   const instrument = screen.instrument;
+  // Straight on from the screen just saved? (Not a later survey after a wait.)
+  const followsSaved = state === "question" && saveState === "saved";
   current = {
     key: screen.key,
     hash: instrument.hash,
@@ -161,7 +163,7 @@ function renderQuestion(screen) {
   saveState = null;
   // "Saved" (for the screen before) stays a moment, or until the first choice here.
   clearTimeout(savedNoticeTimer);
-  if ($("save-status").classList.contains("saved")) {
+  if (followsSaved && $("save-status").classList.contains("saved")) {
     savedNoticeTimer = setTimeout(() => {
       if (saveState === null && $("save-status").classList.contains("saved")) setSaveStatus("");
     }, SAVED_NOTICE_MS);
