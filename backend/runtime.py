@@ -58,7 +58,10 @@ class Runtime:
             robot,
             self.store,
             config=config,
-            clock=RealTimeClock(speed=settings.rehearsal_speed),
+            # A rehearsal's ticks are shorter than the clock's final spin: sleep only.
+            clock=RealTimeClock(speed=settings.rehearsal_speed, spin_s=0.0)
+            if settings.rehearsal_speed > 1.0
+            else RealTimeClock(),
             settings_snapshot=settings.model_dump(mode="json"),
             rehearsal=settings.rehearsal,
         )

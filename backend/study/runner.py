@@ -175,10 +175,14 @@ def apply(plan: Plan, state: SessionState, action: Action) -> Transition:  # noq
             raise TransitionError("the experimenter's view is blinded already")
         return _go(state, dataclasses.replace(state, unblinded=False), action, step)
 
-    # System reports are accepted while paused: the world does not pause.
+    # Reports of the world are accepted while paused: the world does not pause. A trial
+    # only starts at the experimenter's request, which a pause refuses (a paused session
+    # never has a running trial).
     if name == "trial_started":
         if state.stage != "ready" or step is None or step.kind != "trial":
             raise TransitionError(f"no trial can start {where}")
+        if state.paused:
+            raise TransitionError("the session is paused; resume it before starting a trial")
         if action.trial_id is None:
             raise TransitionError("trial_started needs the trial's id")
         new = dataclasses.replace(state, stage="running", trial_id=action.trial_id)
@@ -259,12 +263,18 @@ def apply(plan: Plan, state: SessionState, action: Action) -> Transition:  # noq
     raise AssertionError(name)  # pragma: no cover - every action is handled above
 
 
-def recover(plan: Plan, state: SessionState, trial_status: str | None) -> Transition | None:
+def recover(
+    plan: Plan,
+    state: SessionState,
+    trial_status: str | None,
+    grasp_success: bool | None = None,
+) -> Transition | None:
     """After a restart: a session left ``running`` whose trial is no longer running.
 
     ``trial_status`` is the stored status of ``state.trial_id`` (None if the
-    row is gone). Returns the ``trial_ended`` transition, or None when there
-    is nothing to recover.
+    row is gone), ``grasp_success`` its stored verdict (the robot's proposal
+    when the trial ended normally but its report was lost). Returns the
+    ``trial_ended`` transition, or None when there is nothing to recover.
     """
     if state.stage != "running" or trial_status == "running":
         return None
@@ -275,6 +285,7 @@ def recover(plan: Plan, state: SessionState, trial_status: str | None) -> Transi
             "trial_ended",
             trial_id=state.trial_id,
             status=trial_status or "interrupted",
+            grasp_success=grasp_success if trial_status == "ok" else None,
             reason="recovered after a restart",
         ),
     )

@@ -133,6 +133,9 @@ class StudyService:
         self._lock = threading.RLock()
         #: Monotonic time the tablet of each session last asked for its screen.
         self._tablet_seen: dict[int, float] = {}
+        #: The newest trial started here (session, trial, step): the live state shows its alpha
+        #: until the next trial, so the blinding switch applies to it while it runs and after.
+        self._newest_trial: tuple[int, int, Step] | None = None
         if control is not None:
             control.add_trial_end_listener(self._on_trial_end)
 
@@ -143,12 +146,12 @@ class StudyService:
         cut = []
         with self._lock:
             for row in self.store.sessions("active"):
-                status = (
-                    self.store.trial_status(row.state.trial_id)
+                status, grasp_success = (
+                    self.store.trial_outcome(row.state.trial_id)
                     if row.state.trial_id is not None
-                    else None
+                    else (None, None)
                 )
-                t = runner.recover(row.plan, row.state, status)
+                t = runner.recover(row.plan, row.state, status, grasp_success)
                 if t is None:
                     continue
                 self.store.save_transition(row.id, row.revision, t.state, t.records)
@@ -368,9 +371,13 @@ class StudyService:
         except StaleSessionError as exc:
             raise ConflictError(str(exc)) from exc
         if action.name in ("unblind", "blind") and self.control is not None:
-            step = runner.current_step(row.plan, t.state)
-            if t.state.stage == "running" and t.state.trial_id == self.control.current_trial_id:
-                self.control.blind = is_blind(step, t.state)
+            newest = self._newest_trial
+            if (
+                newest is not None
+                and newest[0] == row.id
+                and self.control.current_trial_id in (None, newest[1])
+            ):
+                self.control.blind = is_blind(newest[2], t.state)
         return rev
 
     def _start_trial(self, row: SessionRow) -> None:
@@ -407,6 +414,7 @@ class StudyService:
             trial_id = self.control.start_trial(spec, study=study)
         except ServiceError as exc:
             raise ConflictError(str(exc)) from exc
+        self._newest_trial = (row.id, trial_id, step)
         # The trial may end (and report) before this is stored: the report waits for the lock.
         self._transition(row, Action("trial_started", trial_id=trial_id))
 

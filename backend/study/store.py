@@ -13,7 +13,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import Connection, Engine, insert, select, update
+from sqlalchemy import Connection, Engine, func, insert, select, update
 from sqlalchemy.exc import IntegrityError
 
 from backend.storage.models import (
@@ -192,7 +192,9 @@ class StudyStore:
             "revision": expected_revision + 1,
             "updated_at": now,
             "status": "completed" if state.completed else "active",
-            "ended_at": now if state.completed else None,
+            # A completed session keeps the moment it was completed (the blinding switch
+            # still works on it).
+            "ended_at": func.coalesce(StudySession.ended_at, now) if state.completed else None,
         }
         if tablet_token_sha256 is not None:
             values["tablet_token_sha256"] = tablet_token_sha256
@@ -273,6 +275,14 @@ class StudyStore:
         """The stored status of a trial (None if there is no such trial)."""
         with self.engine.connect() as conn:
             return conn.scalar(select(Trial.status).where(Trial.id == trial_id))
+
+    def trial_outcome(self, trial_id: int) -> tuple[str | None, bool | None]:
+        """A trial's stored status and grasp verdict; ``(None, None)`` if there is no such trial."""
+        with self.engine.connect() as conn:
+            row = conn.execute(
+                select(Trial.status, Trial.grasp_success).where(Trial.id == trial_id)
+            ).first()
+        return (None, None) if row is None else (row.status, row.grasp_success)
 
     def session_trials(self, session_id: int) -> list[dict[str, Any]]:
         """A session's trials in order, with what the runner needs to show them."""
