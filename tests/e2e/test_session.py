@@ -68,15 +68,16 @@ def _answer_tablet(tablet: Page, answered: Counter[str], shots: set[str]) -> Non
         "els => els.map(e => e.dataset.testid)"
     )
     seen: set[str] = set()
-    for testid in items:
-        item = testid.removeprefix("option-").rsplit("-", 1)[0]
+    for first_option in items:
+        item = first_option.removeprefix("option-").rsplit("-", 1)[0]
         if item in seen:
             continue
+        choice = first_option
         if inst == "demographics" and item == "age_range":
-            testid = "option-age_range-declined"
+            choice = "option-age_range-declined"
         elif inst == "soa":
-            testid = f"option-{item}-4"
-        tablet.get_by_test_id(testid).click()
+            choice = f"option-{item}-4"
+        tablet.get_by_test_id(choice).click()
         seen.add(item)
     tablet.get_by_test_id("submit-answers").click()
     tablet.wait_for_function(
