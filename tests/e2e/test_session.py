@@ -61,7 +61,7 @@ def _answer_tablet(tablet: Page, answered: Counter[str], shots: set[str]) -> Non
     """Answer the question set on screen (first option of each item; declines age)."""
     key = tablet.evaluate("window.soaTablet.screenKey()")
     inst = key.split("#")[1]
-    if inst not in shots:
+    if inst in ("demographics", "soa") and inst not in shots:
         shots.add(inst)
         _shot(tablet, f"tablet-{inst}")
     items = tablet.locator("[data-testid^=option-]").evaluate_all(
@@ -160,7 +160,6 @@ def test_a_whole_session_from_enrolment_to_export(rehearsal_server: Server, brow
             pytest.fail(f"unexpected stage {stage} at {step['id']}: {v['guidance']}")
 
     tablet.wait_for_function("window.soaTablet.state() === 'done'", timeout=10_000)
-    _shot(panel, "panel-completed")
     n_trials = sum(s.kind == "trial" for s in plan.steps)
     assert trials_started == n_trials == 31
     assert answered == {"demographics": 1, "perception": 5, "soa": 5}
