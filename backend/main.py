@@ -16,6 +16,7 @@ from backend.api import routes, study, ws
 from backend.api.access import AccessPolicy
 from backend.config import Settings
 from backend.runtime import Runtime
+from backend.study.service import StudyError
 
 FRONTEND_DIR = Path(__file__).resolve().parent.parent / "frontend"
 
@@ -60,6 +61,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(routes.router)
     app.include_router(study.router)
     app.include_router(study.tablet)
+    app.add_exception_handler(StudyError, study.study_error_handler)
     app.include_router(ws.router)
     app.mount("/static", StaticFiles(directory=FRONTEND_DIR), name="static")
 

@@ -8,7 +8,9 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from backend.study.runner import SESSION_ACTIONS
 
 
 class Strict(BaseModel):
@@ -103,19 +105,15 @@ class SessionCreate(Strict):
 class SessionAction(Strict):
     """One of the runner's actions (see ``backend.study.runner``)."""
 
-    action: Literal[
-        "continue",
-        "start_trial",
-        "stop_trial",
-        "confirm",
-        "repeat",
-        "rerun",
-        "skip",
-        "pause",
-        "resume",
-        "unblind",
-        "blind",
-    ]
+    action: str = Field(description=f"one of: {', '.join(SESSION_ACTIONS)}")
+
+    @field_validator("action")
+    @classmethod
+    def _known_action(cls, action: str) -> str:
+        if action not in SESSION_ACTIONS:
+            raise ValueError(f"unknown action {action!r}; actions: {', '.join(SESSION_ACTIONS)}")
+        return action
+
     reason: str | None = Field(None, max_length=500, description="why (re-run, skip, unblind)")
     success: bool | None = Field(None, description="confirm: did the grasp succeed")
     revision: int | None = Field(

@@ -5,7 +5,8 @@ experimenter's secret when served on the network; the tablet's routes
 (``/api/tablet/{session_id}/...``) take that session's tablet token as a
 bearer token and answer nothing else. Refusals carry a message that says why:
 404 unknown, 409 not possible now (an illegal transition, a stale request),
-422 malformed, 401/403 a missing or foreign tablet token.
+422 malformed, 401/403 a missing or foreign tablet token (``study_error_handler``,
+registered by the app, turns every ``StudyError`` into its status and message).
 """
 
 from __future__ import annotations
@@ -13,7 +14,8 @@ from __future__ import annotations
 from typing import Annotated, Any
 
 import segno
-from fastapi import APIRouter, Depends, Header, HTTPException, Request, status
+from fastapi import APIRouter, Depends, Header, Request, status
+from fastapi.responses import JSONResponse
 
 from backend.api.access import bearer, require_experimenter
 from backend.api.routes import RuntimeDep
@@ -25,17 +27,17 @@ router = APIRouter(prefix="/api", dependencies=[Depends(require_experimenter)])
 tablet = APIRouter(prefix="/api/tablet")
 
 
-def _http(exc: StudyError) -> HTTPException:
-    return HTTPException(exc.status, str(exc))
+async def study_error_handler(request: Request, exc: Exception) -> JSONResponse:
+    """A study refusal as HTTP: its status (404, 409, 422, 401, 403) and its message."""
+    assert isinstance(exc, StudyError)
+    headers = {"WWW-Authenticate": "Bearer"} if exc.status == 401 else None
+    return JSONResponse({"detail": str(exc)}, status_code=exc.status, headers=headers)
 
 
 @router.post("/participants", status_code=status.HTTP_201_CREATED)
 def enrol(body: ParticipantCreate, rt: RuntimeDep) -> dict[str, Any]:
     """Enrol a participant; the plan is drawn from the seed and stored now."""
-    try:
-        return rt.study.enrol(body.code, body.seed, body.notes)
-    except StudyError as exc:
-        raise _http(exc) from exc
+    return rt.study.enrol(body.code, body.seed, body.notes)
 
 
 @router.get("/participants")
@@ -47,28 +49,19 @@ def participants(rt: RuntimeDep) -> list[dict[str, Any]]:
 @router.get("/participants/{participant_id}")
 def participant(participant_id: int, rt: RuntimeDep) -> dict[str, Any]:
     """One participant."""
-    try:
-        return rt.study.participant(participant_id)
-    except StudyError as exc:
-        raise _http(exc) from exc
+    return rt.study.participant(participant_id)
 
 
 @router.get("/participants/{participant_id}/plan")
 def participant_plan(participant_id: int, rt: RuntimeDep) -> dict[str, Any]:
     """A participant's whole stored plan, alphas included (for the protocol's records)."""
-    try:
-        return rt.study.plan(participant_id).to_json_dict()
-    except StudyError as exc:
-        raise _http(exc) from exc
+    return rt.study.plan(participant_id).to_json_dict()
 
 
 @router.post("/sessions", status_code=status.HTTP_201_CREATED)
 def start_session(body: SessionCreate, rt: RuntimeDep) -> dict[str, Any]:
     """Open a session at the first step of the participant's plan."""
-    try:
-        return rt.study.start_session(body.participant_id)
-    except StudyError as exc:
-        raise _http(exc) from exc
+    return rt.study.start_session(body.participant_id)
 
 
 @router.get("/sessions")
@@ -80,35 +73,26 @@ def sessions(rt: RuntimeDep) -> list[dict[str, Any]]:
 @router.get("/sessions/{session_id}")
 def session(session_id: int, rt: RuntimeDep) -> dict[str, Any]:
     """The session as the panel shows it: the step, what to do now, the tablet, the log."""
-    try:
-        return rt.study.view(session_id)
-    except StudyError as exc:
-        raise _http(exc) from exc
+    return rt.study.view(session_id)
 
 
 @router.post("/sessions/{session_id}/actions")
 def act(session_id: int, body: SessionAction, rt: RuntimeDep) -> dict[str, Any]:
     """Apply one of the runner's actions; 409 with the reason when it is not possible now."""
-    try:
-        return rt.study.act(
-            session_id,
-            body.action,
-            reason=body.reason,
-            success=body.success,
-            revision=body.revision,
-        )
-    except StudyError as exc:
-        raise _http(exc) from exc
+    return rt.study.act(
+        session_id,
+        body.action,
+        reason=body.reason,
+        success=body.success,
+        revision=body.revision,
+    )
 
 
 @router.post("/sessions/{session_id}/tablet")
 def pair_tablet(session_id: int, request: Request, rt: RuntimeDep) -> dict[str, Any]:
     """A new tablet token for the session, as a URL and its QR code (SVG)."""
     base = rt.settings.public_url or str(request.base_url)
-    try:
-        pairing = rt.study.pair_tablet(session_id, base)
-    except StudyError as exc:
-        raise _http(exc) from exc
+    pairing = rt.study.pair_tablet(session_id, base)
     qr = segno.make(pairing.url, error="m")
     warning = None
     if rt.settings.public_url is None and is_loopback(request.url.hostname or ""):
@@ -131,10 +115,7 @@ TokenHeader = Annotated[str | None, Header(alias="authorization")]
 @tablet.get("/{session_id}/screen")
 def tablet_screen(session_id: int, rt: RuntimeDep, authorization: TokenHeader = None) -> Any:
     """What the tablet shows now: one question set, or a neutral waiting screen."""
-    try:
-        return rt.study.tablet_screen(session_id, bearer(authorization))
-    except StudyError as exc:
-        raise _http(exc) from exc
+    return rt.study.tablet_screen(session_id, bearer(authorization))
 
 
 @tablet.post("/{session_id}/answers")
@@ -142,13 +123,10 @@ def tablet_answers(
     session_id: int, body: TabletAnswers, rt: RuntimeDep, authorization: TokenHeader = None
 ) -> dict[str, Any]:
     """Store one screen's answers; answered only once they are committed."""
-    try:
-        return rt.study.submit_answers(
-            session_id,
-            bearer(authorization),
-            body.screen_key,
-            body.instrument_hash,
-            body.answers,
-        )
-    except StudyError as exc:
-        raise _http(exc) from exc
+    return rt.study.submit_answers(
+        session_id,
+        bearer(authorization),
+        body.screen_key,
+        body.instrument_hash,
+        body.answers,
+    )

@@ -54,6 +54,9 @@ EXPERIMENTER_ACTIONS: Final[tuple[str, ...]] = (
     "unblind",
     "blind",
 )
+#: What a client may ask of a session: the runner's actions, and stopping the running trial
+#: (the service's; the runner hears of it as ``trial_ended``).
+SESSION_ACTIONS: Final[tuple[str, ...]] = ("stop_trial", *EXPERIMENTER_ACTIONS)
 #: What the system reports (never sent by a client).
 SYSTEM_ACTIONS: Final[tuple[str, ...]] = ("trial_started", "trial_ended", "survey_completed")
 #: Actions that need a reason (they are deviations from the plan, or lift the blinding).
