@@ -114,9 +114,7 @@ def upgrade() -> None:
         sa.Column("answered_at", sa.DateTime(timezone=True), nullable=False),
         sa.UniqueConstraint("session_id", "step", "item", name="uq_survey_responses_item"),
     )
-    op.create_index(
-        "ix_survey_responses_session_id", "survey_responses", ["session_id", "id"]
-    )
+    op.create_index("ix_survey_responses_session_id", "survey_responses", ["session_id", "id"])
 
 
 def downgrade() -> None:
