@@ -430,23 +430,27 @@ class ControlLoop:
         clock = self.clock
         start = clock.now()
         n = 0  # deadline index since start
+        # Deadlines inside the run: index i < n_window (every one is ticked or missed).
+        n_window = math.inf if duration_s is None else math.ceil((duration_s - 1e-12) / period)
         self._stop.clear()
         try:
             while not self._stop.is_set():
                 if max_ticks is not None and stats.ticks >= max_ticks:
                     break
-                deadline = start + n * period
-                if duration_s is not None and deadline - start >= duration_s - 1e-12:
+                if n >= n_window:
                     break
+                deadline = start + n * period
                 clock.sleep_until(deadline)
                 t = clock.now()
                 late = t - deadline
                 if late >= period:
-                    skipped = int(late // period)
+                    skipped = int(min(late // period, n_window - n))
                     stats.missed_ticks += skipped
                     log.warning("loop %.2f ms late: skipped %d tick(s)", late * 1e3, skipped)
                     n += skipped
                     late -= skipped * period
+                    if n >= n_window:  # the run's time is up: a tick now would lie past it
+                        break
                 if before_tick is not None:
                     before_tick(t)
                 sample = self.tick(t)

@@ -178,3 +178,31 @@ def test_commands_need_a_connection():
 def test_start_pose_is_where_tasks_say(twin_robot):
     twin_robot.reset("cylinder", "far")
     assert np.allclose(twin_robot.read_state().p_tcp, START_TCP_POSITION, atol=2e-3)
+
+
+class _LateClock(SimulatedClock):
+    """Simulated time that wakes ``late_s`` late for the deadlines in ``late_at`` (indices)."""
+
+    def __init__(self, period_s: float, late_at: set[int], late_s: float) -> None:
+        super().__init__()
+        self.period_s, self.late_at, self.late_s = period_s, late_at, late_s
+
+    def sleep_until(self, deadline: float) -> None:
+        super().sleep_until(deadline)
+        if round(deadline / self.period_s) in self.late_at:
+            self._now += self.late_s
+
+
+@pytest.mark.parametrize("late_index", [0, 10, 147, 148, 149])
+def test_every_deadline_of_a_run_is_ticked_or_missed_once_even_when_late_at_the_end(
+    twin_robot, late_index
+):
+    twin_robot.reset("cylinder", "near")
+    clock = _LateClock(0.002, {late_index}, 0.00408)  # two periods and a bit
+    loop = ControlLoop(
+        twin_robot, LatestInput(), MemoryRecorder(), goal_position("cylinder", "near"), clock=clock
+    )
+    stats = loop.run(duration_s=0.3)
+    assert stats.ticks + stats.missed_ticks == 150
+    assert stats.missed_ticks == min(2, 150 - late_index)
+    assert all(s.t < 0.3 for s in loop.recorder.samples)  # type: ignore[attr-defined]
