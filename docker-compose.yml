@@ -22,6 +22,10 @@ services:
       # - /path/to/mujoco_menagerie:/menagerie:ro    # offline models, with MENAGERIE_ROOT below
     environment:
       SOALAB_DATABASE_URL: ${SOALAB_DATABASE_URL:-}
+      # Served on the network: the panel asks for this secret (when unset, one is generated
+      # and printed in `docker compose logs soalab`).
+      SOALAB_EXPERIMENTER_SECRET: ${SOALAB_EXPERIMENTER_SECRET:-}
+      SOALAB_PUBLIC_URL: ${SOALAB_PUBLIC_URL:-}
       # MENAGERIE_ROOT: /menagerie
     depends_on:
       postgres:

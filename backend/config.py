@@ -29,7 +29,10 @@ def is_loopback(host: str) -> bool:
 class Settings(BaseSettings):
     """Everything the service can be told; the defaults run the twin on SQLite."""
 
-    model_config = SettingsConfigDict(env_prefix="SOALAB_", extra="forbid", frozen=True)
+    # An empty variable counts as unset: what docker compose passes for `${VAR:-}`.
+    model_config = SettingsConfigDict(
+        env_prefix="SOALAB_", extra="forbid", frozen=True, env_ignore_empty=True
+    )
 
     host: str = Field("127.0.0.1", description="address the web service listens on")
     port: int = Field(8000, ge=0, le=65535, description="web service port (0: any free port)")

@@ -1,0 +1,52 @@
+"""Settings from the environment: what docker compose passes must start the service."""
+
+from __future__ import annotations
+
+import pytest
+from pydantic import ValidationError
+
+from backend.config import Settings, is_loopback
+
+
+def test_empty_variables_count_as_unset(monkeypatch: pytest.MonkeyPatch):
+    # docker-compose.yml passes `${SOALAB_DATABASE_URL:-}`: empty when the user set nothing.
+    monkeypatch.setenv("SOALAB_DATABASE_URL", "")
+    monkeypatch.setenv("SOALAB_EXPERIMENTER_SECRET", "")
+    s = Settings()
+    assert s.database_url is None and s.experimenter_secret is None
+    assert s.resolved_database_url.startswith("sqlite:///")
+
+
+def test_bad_values_are_refused_with_the_setting_named(monkeypatch: pytest.MonkeyPatch):
+    monkeypatch.setenv("SOALAB_DATABASE_URL", "data/soalab.db")
+    with pytest.raises(ValidationError, match="not a database URL"):
+        Settings()
+    monkeypatch.delenv("SOALAB_DATABASE_URL")
+    monkeypatch.setenv("SOALAB_EXPERIMENTER_SECRET", "short")
+    with pytest.raises(ValidationError, match="experimenter_secret"):
+        Settings()
+
+
+def test_a_faster_clock_needs_the_rehearsal():
+    with pytest.raises(ValidationError, match="needs rehearsal"):
+        Settings(rehearsal_speed=4.0)
+    assert Settings(rehearsal=True, rehearsal_speed=4.0).rehearsal_speed == 4.0
+
+
+@pytest.mark.parametrize(
+    ("host", "loopback"),
+    [
+        ("127.0.0.1", True),
+        ("127.1.2.3", True),
+        ("::1", True),
+        ("[::1]", True),
+        ("localhost", True),
+        ("0.0.0.0", False),
+        ("192.168.1.20", False),
+        ("::", False),
+        ("lab-pc.local", False),
+    ],
+)
+def test_loopback_addresses(host: str, loopback: bool):
+    assert is_loopback(host) is loopback
+    assert Settings(host=host).loopback_only is loopback
