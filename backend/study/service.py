@@ -278,10 +278,10 @@ class StudyService:
             actions = [a for a in actions if a != "unblind"]  # only where α is blind
         if state.stage == "running" and not state.paused:
             actions.insert(0, "stop_trial")
-        done_steps = {
-            e["detail"].get("step"): e["detail"].get("deviation")
-            for e in reversed(self.store.events(session_id, limit=10_000))
-            if e["kind"] == "deviation" and e["detail"].get("deviation") == "skip"
+        skipped = {
+            e["detail"].get("step")
+            for e in self.store.events(session_id, limit=10_000, kind="deviation")
+            if e["detail"].get("deviation") == "skip"
         }
         outline = [
             {
@@ -292,7 +292,7 @@ class StudyService:
                 "title": s.title,
                 "state": (
                     "skipped"
-                    if s.id in done_steps and s.index < state.step_index
+                    if s.id in skipped and s.index < state.step_index
                     else "done"
                     if s.index < state.step_index
                     else "current"

@@ -318,15 +318,15 @@ class StudyStore:
                 .limit(1)
             )
 
-    def events(self, session_id: int, limit: int = 200) -> list[dict[str, Any]]:
-        """A session's newest events (step actions, deviations ...), newest first."""
+    def events(
+        self, session_id: int, limit: int = 200, kind: str | None = None
+    ) -> list[dict[str, Any]]:
+        """A session's newest events (of ``kind``: step actions, deviations ...), newest first."""
+        query = select(*Event.__table__.c).where(Event.session_id == session_id)
+        if kind is not None:
+            query = query.where(Event.kind == kind)
         with self.engine.connect() as conn:
-            rows = conn.execute(
-                select(*Event.__table__.c)
-                .where(Event.session_id == session_id)
-                .order_by(Event.id.desc())
-                .limit(limit)
-            ).all()
+            rows = conn.execute(query.order_by(Event.id.desc()).limit(limit)).all()
         return [
             {"id": r.id, "at": r.at, "kind": r.kind, "trial_id": r.trial_id, "detail": r.detail}
             for r in rows
