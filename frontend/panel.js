@@ -101,7 +101,7 @@
         t.grasp_success === null ? "–" : (t.grasp_success ? "yes" : "no"),
         fmt(t.duration_s, 1), fmt(t.path_length_m, 3), t.blinded ? "blind" : fmt(t.alpha_mean, 2),
         t.blinded ? "blind" : (t.alpha_changes ?? "–"),
-        deg(t.theta_d_mean_rad)];
+        t.blinded ? "blind" : deg(t.theta_d_mean_rad)];
       for (const c of cells) { const td = document.createElement("td"); td.textContent = c; tr.appendChild(td); }
       body.appendChild(tr);
     }

@@ -45,6 +45,9 @@ from sim.tasks import TASK_NAMES, goal_names, goal_position
 log = logging.getLogger(__name__)
 
 AlphaMode = Literal["fixed", "dial"]
+#: Live figures hidden from a blind experimenter: alpha, and what it could be read from
+#: (the blend a_out of a_user and a_robot, and their angle theta_d).
+BLINDED_LIVE_FIELDS = ("alpha", "a_user", "a_robot", "a_out", "theta_d_rad")
 TrialStatus = Literal["ok", "aborted", "interrupted"]
 
 
@@ -614,8 +617,10 @@ class ControlService:
                 goal_distance_m=goal_distance,
                 at_goal=goal_distance <= self.loop.config.goal_tol,
             )
-        if self.blind:
-            out["alpha"] = None
+        if self.blind:  # every figure alpha could be read from, not alpha alone
+            out.update(dict.fromkeys(BLINDED_LIVE_FIELDS))
+            if out["trial"] is not None:
+                out["trial"]["theta_d_mean_rad"] = None
         return out
 
 

@@ -51,7 +51,14 @@ CODE_MAX_LEN: Final = 32
 NOTES_MAX_LEN: Final = 2000
 REASON_MAX_LEN: Final = 500
 #: What the panel's trial list hides of a perception-test trial while blind.
-BLINDED_TRIAL_FIELDS: Final = ("alpha_initial", "alpha_mean", "alpha_std", "alpha_changes", "delta")
+BLINDED_TRIAL_FIELDS: Final = (
+    "alpha_initial",
+    "alpha_mean",
+    "alpha_std",
+    "alpha_changes",
+    "delta",
+    "theta_d_mean_rad",  # the mean angle between a_out and a_user grows with alpha
+)
 
 
 class StudyError(Exception):

@@ -118,7 +118,7 @@ class ViewProcess:
     read at each published frame, on the control thread: keep it trivial) says
     whether the participant sees alpha; ``alpha_blind`` (likewise) withholds alpha
     from both views (the perception test, for a blind experimenter): the frame
-    then carries no alpha at all.
+    then carries no alpha, and no command arrows (their blend shows alpha).
     """
 
     def __init__(
@@ -331,8 +331,9 @@ class ViewProcess:
             else:
                 alpha, p_tcp = sample.alpha, sample.p_tcp
                 a_user, a_robot, a_out = sample.a_user, sample.a_robot, sample.a_out
-            if blind:
+            if blind:  # alpha, and the arrows it could be read from
                 alpha = math.nan
+                a_user = a_robot = a_out = _ZERO3
             return self.channel.write(
                 task_index=self._task_index.get(twin.task, -1),
                 xpos=data.xpos,

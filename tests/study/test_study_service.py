@@ -439,6 +439,11 @@ def test_perception_trials_are_blind_until_unblinded_with_a_reason(open_rig):
     trial_id = start_and_wait_for_motion(rig, sid)
     live = rig.arm.snapshot()
     assert live["alpha"] is None and live["alpha_blinded"] is True
+    # Nothing alpha could be read from: the commands' blend and their angle.
+    for key in ("a_user", "a_robot", "a_out", "theta_d_rad"):
+        assert live[key] is None, key
+    assert live["trial"]["theta_d_mean_rad"] is None
+    assert live["p_tcp"] is not None  # the rest stays live
     view = study.view(sid)
     assert view["step"]["alpha"] is None and view["step"]["delta"] is None
 
@@ -448,7 +453,9 @@ def test_perception_trials_are_blind_until_unblinded_with_a_reason(open_rig):
 
     hidden = listed()
     assert hidden["blinded"] is True
-    assert all(hidden[k] is None for k in ("alpha_initial", "alpha_mean", "delta"))
+    assert all(
+        hidden[k] is None for k in ("alpha_initial", "alpha_mean", "delta", "theta_d_mean_rad")
+    )
 
     for blank in (None, "", "   "):
         with pytest.raises(ConflictError, match="needs a reason"):
@@ -459,6 +466,7 @@ def test_perception_trials_are_blind_until_unblinded_with_a_reason(open_rig):
     assert "blinded" not in view["step"]
     live = rig.arm.snapshot()
     assert live["alpha"] == pytest.approx(step.alpha) and live["alpha_blinded"] is False
+    assert live["a_out"] is not None
     shown = listed()
     assert "blinded" not in shown
     assert shown["alpha_initial"] == step.alpha and shown["delta"] == step.delta

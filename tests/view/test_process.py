@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import multiprocessing
@@ -213,3 +214,33 @@ def test_settings_are_checked_before_anything_starts() -> None:
     assert publish_every_for(500.0, 60.0) == 4
     assert publish_every_for(100.0, 60.0) == 1
     assert max_bodies() == max(sim_scene.build_model(t).nbody for t in TASK_NAMES)
+
+
+def test_a_blind_experimenter_gets_no_alpha_and_no_command_arrows(
+    view: ViewProcess, twin: Twin
+) -> None:
+    """The perception test: alpha, and the arrows whose blend shows it, stay off both views."""
+
+    def experimenter() -> tuple[str, bool]:
+        messages = browser_state(view.experimenter_port)
+        text = json.dumps(messages, default=str)  # the alpha label, wherever viser keeps it
+        a_out = [
+            m["visible"]
+            for m in messages
+            if m.get("name") == "/overlay/a_out" and m["type"] == "SetSceneNodeVisibilityMessage"
+        ]
+        return text, bool(a_out) and a_out[-1]
+
+    view.alpha_blind = lambda: True  # read at each published frame
+    try:
+        drive(view, twin, steps=5, alpha=0.63, a_user=(0.08, 0.0, 0.0))
+        assert wait_until(lambda: settled(view))
+        text, arrows = experimenter()
+        assert "0.63" not in text and not arrows
+        assert "63" not in alpha_bar(browser_state(view.participant_port))[2]
+    finally:
+        view.alpha_blind = False
+    drive(view, twin, steps=5, alpha=0.63, a_user=(0.08, 0.0, 0.0))
+    assert wait_until(lambda: settled(view))
+    text, arrows = experimenter()
+    assert "0.63" in text and arrows
