@@ -301,7 +301,8 @@ class ControlService:
         """Call ``listener(trial_id, status, grasp_success)`` once each trial is closed.
 
         It runs on the supervisor thread after the trial's row has its outcome
-        and metrics; an exception is logged and does not stop the others.
+        and metrics (when the row could not be closed, with status
+        ``interrupted``); an exception is logged and does not stop the others.
         """
         self._trial_end_listeners = [*self._trial_end_listeners, listener]
 
@@ -530,7 +531,9 @@ class ControlService:
                     "marked interrupted at the next start",
                     trial_id,
                 )
-                continue
+                # Its outcome is not stored: for the listeners (the study's runner) it was
+                # interrupted, so the session can re-run it now rather than after a restart.
+                status, grasp_success = "interrupted", None
             for listener in self._trial_end_listeners:
                 try:
                     listener(trial_id, status, grasp_success)

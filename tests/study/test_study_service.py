@@ -683,3 +683,26 @@ def test_a_restart_during_the_demographics_questionnaire_keeps_the_tablet_screen
     view = rig.study.act(sid, "continue")
     assert view["step"]["id"] == "teleop_training/pringles"
     assert view["actions"][0] == "start_trial"
+
+
+def test_a_trial_whose_row_cannot_be_closed_leaves_the_session_interrupted_not_stuck(
+    open_rig, monkeypatch
+):
+    """The database refuses to close the trial: the session must still be able to go on."""
+    rig = open_rig()
+    study = rig.study
+    sid = enrol_and_start(study)
+    jump(study, sid, "perception/round-1/trial-1")
+    trial_id = start_and_wait_for_motion(rig, sid)
+
+    def refuse(*args: object, **kwargs: object) -> None:
+        raise RuntimeError("the database is gone (injected)")
+
+    monkeypatch.setattr(rig.store, "finish_trial", refuse)
+    study.act(sid, "stop_trial")
+    view = wait_stage(study, sid, "interrupted")
+    assert view["trial_id"] == trial_id
+    assert rig.store.get_trial(trial_id)["status"] == "running"  # fixed at the next start
+    monkeypatch.undo()
+    view = study.act(sid, "rerun", reason=REASON)
+    assert (view["stage"], view["attempt"]) == ("ready", 2)
