@@ -15,6 +15,7 @@ import hmac
 from typing import Final
 
 from fastapi import HTTPException, Request, WebSocket, status
+from starlette.requests import HTTPConnection
 
 COOKIE_NAME: Final = "soalab_experimenter"
 
@@ -47,18 +48,23 @@ def bearer(authorization: str | None) -> str | None:
     return token.strip() if scheme.lower() == "bearer" and token.strip() else None
 
 
-def _policy(app_state: object) -> AccessPolicy:
-    policy: AccessPolicy | None = getattr(app_state, "access", None)
+def policy_of(conn: HTTPConnection) -> AccessPolicy:
+    """The app's access policy (set by ``create_app``)."""
+    policy: AccessPolicy | None = getattr(conn.app.state, "access", None)
     if policy is None:  # pragma: no cover - set by create_app
         raise RuntimeError("no access policy configured")
     return policy
 
 
+def is_experimenter(conn: HTTPConnection) -> bool:
+    """Does this request or WebSocket carry the experimenter's secret (bearer or cookie)?"""
+    token = bearer(conn.headers.get("authorization")) or conn.cookies.get(COOKIE_NAME)
+    return policy_of(conn).allows(token)
+
+
 def require_experimenter(request: Request) -> None:
     """Dependency of the experimenter's routes: 401 without the secret (when one is needed)."""
-    policy = _policy(request.app.state)
-    token = bearer(request.headers.get("authorization")) or request.cookies.get(COOKIE_NAME)
-    if not policy.allows(token):
+    if not is_experimenter(request):
         raise HTTPException(
             status.HTTP_401_UNAUTHORIZED,
             "this service is served on the network: log in with the experimenter's secret",
@@ -68,6 +74,4 @@ def require_experimenter(request: Request) -> None:
 
 def websocket_allowed(websocket: WebSocket) -> bool:
     """May this WebSocket connect (the experimenter's cookie or bearer header)?"""
-    policy = _policy(websocket.app.state)
-    token = bearer(websocket.headers.get("authorization")) or websocket.cookies.get(COOKIE_NAME)
-    return policy.allows(token)
+    return is_experimenter(websocket)

@@ -13,7 +13,7 @@ from fastapi import APIRouter, Depends, HTTPException, Query, Request, status
 from fastapi.responses import FileResponse, Response
 from starlette.background import BackgroundTask
 
-from backend.api.access import COOKIE_NAME, AccessPolicy, bearer, require_experimenter
+from backend.api.access import COOKIE_NAME, is_experimenter, policy_of, require_experimenter
 from backend.api.schemas import (
     GamepadMapping,
     Health,
@@ -67,15 +67,13 @@ def health(rt: RuntimeDep) -> Health:
 @public.get("/access")
 def access(request: Request) -> dict[str, bool]:
     """Does the panel need the experimenter's secret, and does this browser have it."""
-    policy: AccessPolicy = request.app.state.access
-    token = bearer(request.headers.get("authorization")) or request.cookies.get(COOKIE_NAME)
-    return {"login_required": policy.required, "logged_in": policy.allows(token)}
+    return {"login_required": policy_of(request).required, "logged_in": is_experimenter(request)}
 
 
 @public.post("/login")
 def login(body: Login, request: Request, response: Response) -> dict[str, bool]:
     """Check the experimenter's secret and keep it in an HttpOnly cookie for this browser."""
-    policy: AccessPolicy = request.app.state.access
+    policy = policy_of(request)
     if not policy.allows(body.secret):
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, "wrong secret")
     if policy.required:

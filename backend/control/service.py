@@ -167,7 +167,8 @@ class ControlService:
         self.robot = robot
         #: A scripted participant drives every trial (a dry run of the protocol, no people).
         self.rehearsal = rehearsal
-        self._scripted: ScriptedParticipant | None = None
+        #: The scripted participant's eyes (a tick listener) while it drives a trial.
+        self._scripted_sees: Callable[[Sample], None] | None = None
         #: Is alpha shown on the participant's display (the newest trial's ``show_alpha``).
         self.alpha_shown = True
         #: Is alpha hidden from the experimenter's live state (newest trial's ``blind``).
@@ -423,7 +424,8 @@ class ControlService:
             goal_position(spec.task, spec.goal), seed=trial_id, profile=profile, start_t=now
         )
         participant.perceive(now, self.robot.read_state().p_tcp)
-        self._scripted = participant
+        self._scripted_sees = lambda s: participant.perceive(s.t, s.p_tcp)
+        self.add_tick_listener(self._scripted_sees)
         self._gate.source = participant
 
     def _end_trial_intent(self, status: TrialStatus) -> Callable[[], int]:
@@ -439,7 +441,9 @@ class ControlService:
         assert trial is not None
         self._gate.open = False
         self._gate.source = self.hub
-        self._scripted = None
+        if self._scripted_sees is not None:
+            self.remove_tick_listener(self._scripted_sees)
+            self._scripted_sees = None
         self._recorder.target = NullRecorder()
         self._trial = None
         self.store.add_event(
@@ -452,9 +456,6 @@ class ControlService:
         return trial.trial_id
 
     def _on_tick(self, s: Sample) -> None:
-        scripted = self._scripted
-        if scripted is not None:
-            scripted.perceive(s.t, s.p_tcp)
         for listener in self._tick_listeners:  # a snapshot: the list is replaced, not mutated
             try:
                 listener(s)

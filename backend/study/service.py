@@ -25,14 +25,16 @@ import logging
 import secrets
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Final
+
+from sqlalchemy.exc import IntegrityError
 
 from backend.control.service import ControlService, ServiceError, TrialSpec
 from backend.study import runner
 from backend.study.instruments import INSTRUMENTS, AnswerError, score, validate_answers
-from backend.study.plan import MAX_SEED, PHASES, Plan, PlanError, Step, check_seed, draw_plan
+from backend.study.plan import MAX_SEED, PHASES, Plan, PlanError, Step, draw_plan, load_plan
 from backend.study.runner import Action, SessionState, TransitionError
 from backend.study.store import (
     Answer,
@@ -186,7 +188,7 @@ class StudyService:
         if seed is None:
             seed = secrets.randbelow(MAX_SEED + 1)
         try:
-            plan = draw_plan(check_seed(seed))
+            plan = draw_plan(seed)
         except PlanError as exc:
             raise InvalidError(str(exc)) from exc
         try:
@@ -212,7 +214,7 @@ class StudyService:
         row = self.store.participant(participant_id)
         if row is None:
             raise NotFoundError(f"no participant {participant_id}")
-        return Plan.model_validate(row["plan"])
+        return load_plan(row["plan"])
 
     @staticmethod
     def _participant_out(row: Mapping[str, Any]) -> dict[str, Any]:
@@ -242,7 +244,7 @@ class StudyService:
                         f"participant {participant['code']} has an active session "
                         f"({s.id}); resume it instead"
                     )
-            plan = Plan.model_validate(participant["plan"])
+            plan = load_plan(participant["plan"])
             state = runner.initial_state(plan)
             record = runner.Record(
                 "session_start",
@@ -366,17 +368,28 @@ class StudyService:
                 self._transition(row, Action(name, reason=reason, success=success))
         return self.view(session_id)
 
-    def _transition(self, row: SessionRow, action: Action, **extra: Any) -> int:
+    def _save(
+        self,
+        row: SessionRow,
+        state: SessionState,
+        records: Sequence[runner.Record],
+        **extra: Any,
+    ) -> int:
+        """Store a transition of ``row``; a session changed meanwhile is a 409, never a 500."""
+        try:
+            return self.store.save_transition(row.id, row.revision, state, records, **extra)
+        except (StaleSessionError, IntegrityError) as exc:
+            # IntegrityError: another server on the same database stored these answers first.
+            raise ConflictError(
+                f"session {row.id} changed meanwhile; reload and try again"
+            ) from exc
+
+    def _transition(self, row: SessionRow, action: Action) -> int:
         try:
             t = runner.apply(row.plan, row.state, action)
         except TransitionError as exc:
             raise ConflictError(str(exc)) from exc
-        try:
-            rev = self.store.save_transition(
-                row.id, row.revision, t.state, t.records, confirm_trial=t.confirm_trial, **extra
-            )
-        except StaleSessionError as exc:
-            raise ConflictError(str(exc)) from exc
+        rev = self._save(row, t.state, t.records, confirm_trial=t.confirm_trial)
         if action.name in ("unblind", "blind") and self.control is not None:
             newest = self._newest_trial
             if (
@@ -480,16 +493,7 @@ class StudyService:
             record = runner.Record(
                 "tablet_paired", {"replaced": row.tablet_token_sha256 is not None}
             )
-            try:
-                self.store.save_transition(
-                    row.id,
-                    row.revision,
-                    row.state,
-                    [record],
-                    tablet_token_sha256=token_sha256(token),
-                )
-            except StaleSessionError as exc:
-                raise ConflictError(str(exc)) from exc
+            self._save(row, row.state, [record], tablet_token_sha256=token_sha256(token))
             self._tablet_seen.pop(session_id, None)
         url = f"{base_url.rstrip('/')}/tablet/{session_id}#token={token}"
         return Pairing(session_id, token, url)
@@ -603,11 +607,9 @@ class StudyService:
             saved = (step.id, step.round, about, rows)
             if len(pending) == 1:  # the last screen of the step: the step is done with it
                 t = runner.apply(row.plan, row.state, Action("survey_completed"))
-                self.store.save_transition(
-                    row.id, row.revision, t.state, (record, *t.records), answers=saved
-                )
+                self._save(row, t.state, (record, *t.records), answers=saved)
             else:
-                self.store.save_transition(row.id, row.revision, row.state, [record], answers=saved)
+                self._save(row, row.state, [record], answers=saved)
         return {"saved": True, "duplicate": False}
 
     def _tablet_progress(self, row: SessionRow) -> dict[str, Any]:
