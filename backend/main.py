@@ -13,7 +13,7 @@ from fastapi.responses import FileResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
 
 from backend.api import routes, study, ws
-from backend.api.access import AccessPolicy
+from backend.api.access import AccessPolicy, LoopbackGuard
 from backend.config import Settings
 from backend.runtime import Runtime
 from backend.study.service import StudyError
@@ -62,6 +62,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(study.router)
     app.include_router(study.tablet)
     app.add_exception_handler(StudyError, study.study_error_handler)
+    if settings.loopback_only:
+        app.add_middleware(LoopbackGuard)
     app.include_router(ws.router)
     app.mount("/static", StaticFiles(directory=FRONTEND_DIR), name="static")
 

@@ -6,15 +6,17 @@ route (``/api/...`` except health and the tablet's own, and the input
 WebSocket) requires the experimenter's secret, as a bearer token or as the
 cookie that ``POST /api/login`` sets (HttpOnly, SameSite=Strict). The
 tablet's routes take the session-scoped tablet token instead (see
-``backend.study.service``), which opens nothing else.
+``backend.study.service``), which opens nothing else. A loopback service
+refuses other sites' pages (``LoopbackGuard``).
 """
 
 from __future__ import annotations
 
 import hmac
-from typing import Final
+from typing import Any, Final
 
 from fastapi import HTTPException, Request, WebSocket, status
+from fastapi.responses import JSONResponse
 from starlette.requests import HTTPConnection
 
 COOKIE_NAME: Final = "soalab_experimenter"
@@ -75,3 +77,51 @@ def require_experimenter(request: Request) -> None:
 def websocket_allowed(websocket: WebSocket) -> bool:
     """May this WebSocket connect (the experimenter's cookie or bearer header)?"""
     return is_experimenter(websocket)
+
+
+#: The names a loopback-only service answers to (a browser tab on this machine uses these).
+LOOPBACK_NAMES: Final = frozenset({"127.0.0.1", "localhost", "::1"})
+_UNSAFE_METHODS: Final = frozenset({"POST", "PUT", "PATCH", "DELETE"})
+
+
+def _hostname(value: str) -> str:
+    """The host of a ``Host`` header or an ``Origin`` (no scheme, port or brackets)."""
+    host = value.split("://", 1)[-1].split("/", 1)[0]
+    if host.startswith("["):
+        return host[1 : host.find("]")]
+    return host.rsplit(":", 1)[0] if host.count(":") == 1 else host
+
+
+class LoopbackGuard:
+    """ASGI middleware of a loopback-only service: no login, so no other site may use it.
+
+    Without a secret, two attacks remain open to any web page the experimenter
+    visits: DNS rebinding (a page of another site whose name now points at
+    127.0.0.1 reads the API: its requests carry that other name as ``Host``)
+    and cross-site requests (a page's form or script sends a POST here: it
+    carries that page's ``Origin``). Both are refused with 403; a request
+    without ``Origin`` (curl, scripts, tests) passes the second check.
+    """
+
+    def __init__(self, app: Any) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+        if scope["type"] in ("http", "websocket"):
+            headers = {k.decode("latin-1"): v.decode("latin-1") for k, v in scope["headers"]}
+            reason = None
+            host = headers.get("host")
+            if host is not None and _hostname(host) not in LOOPBACK_NAMES:
+                reason = f"this service answers at 127.0.0.1 or localhost only, not {host!r}"
+            origin = headers.get("origin")
+            unsafe = scope["type"] == "websocket" or scope.get("method") in _UNSAFE_METHODS
+            if reason is None and unsafe and origin and _hostname(origin) not in LOOPBACK_NAMES:
+                reason = f"a request from another site ({origin}) is refused"
+            if reason is not None:
+                if scope["type"] == "websocket":
+                    await send({"type": "websocket.close", "code": 1008, "reason": reason})
+                    return
+                response = JSONResponse({"detail": reason}, status_code=403)
+                await response(scope, receive, send)
+                return
+        await self.app(scope, receive, send)

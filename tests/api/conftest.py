@@ -36,5 +36,5 @@ def make_settings(data_dir: Path, **overrides: object) -> Settings:
 def client(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]:
     """A running service (one per test module: starting it builds the twin and views)."""
     settings = make_settings(tmp_path_factory.mktemp("soalab-data"))
-    with TestClient(create_app(settings)) as c:
+    with TestClient(create_app(settings), base_url="http://127.0.0.1") as c:
         yield c

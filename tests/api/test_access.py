@@ -285,11 +285,65 @@ def test_secret_rules():
 
 
 def test_a_loopback_service_asks_for_nothing(tmp_path: Path):
-    with TestClient(create_app(make_settings(tmp_path, host="127.0.0.1"))) as c:
+    with TestClient(
+        create_app(make_settings(tmp_path, host="127.0.0.1")), base_url="http://127.0.0.1"
+    ) as c:
         assert c.get("/api/access").json() == {"login_required": False, "logged_in": True}
         assert c.get("/api/state").status_code == 200
         assert c.get("/api/sessions").status_code == 200
         assert c.post("/api/login", json={"secret": "anything"}).json() == {"logged_in": True}
         assert COOKIE_NAME not in c.cookies  # nothing to remember
-        with c.websocket_connect("/ws/input?name=test") as ws:
+        with c.websocket_connect("ws://127.0.0.1/ws/input?name=test") as ws:
             assert ws.receive_json()["type"] == "lease"
+
+
+@pytest.fixture(scope="module")
+def loopback(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]:
+    """The service as served on loopback (no secret)."""
+    settings = make_settings(tmp_path_factory.mktemp("soalab-loopback"), host="127.0.0.1")
+    with TestClient(create_app(settings), base_url="http://127.0.0.1") as c:
+        yield c
+
+
+@pytest.mark.parametrize("host", ["127.0.0.1:8000", "localhost:8000", "[::1]:8000", "localhost"])
+def test_a_loopback_service_answers_its_own_names(loopback: TestClient, host: str):
+    assert loopback.get("/api/sessions", headers={"host": host}).status_code == 200
+
+
+def test_a_loopback_service_refuses_other_names_and_other_sites(loopback: TestClient):
+    client = loopback
+    # DNS rebinding: another site's name pointed at 127.0.0.1 reads nothing.
+    res = client.get("/api/sessions", headers={"host": "evil.example:8000"})
+    assert res.status_code == 403 and "127.0.0.1 or localhost only" in res.json()["detail"]
+    assert client.get("/api/health", headers={"host": "evil.example"}).status_code == 403
+    # A page of another site cannot act here (a form post needs no CORS)...
+    before = client.get("/api/participants").json()
+    res = client.post(
+        "/api/participants",
+        json={"code": "EVIL1"},
+        headers={"origin": "https://evil.example"},
+    )
+    assert res.status_code == 403 and "another site" in res.json()["detail"]
+    assert client.post("/api/estop", headers={"origin": "null"}).status_code == 403
+    assert client.get("/api/participants").json() == before  # nothing changed
+    with (
+        pytest.raises(WebSocketDisconnect) as closed,
+        client.websocket_connect(
+            "ws://127.0.0.1/ws/input?name=x", headers={"origin": "https://evil.example"}
+        ) as ws,
+    ):
+        ws.receive_json()
+    assert closed.value.code == 1008
+    # ...while the panel's own page (its origin is this service) can, and so can scripts.
+    ok = client.post(
+        "/api/participants", json={"code": "GUARD1"}, headers={"origin": "http://127.0.0.1:8000"}
+    )
+    assert ok.status_code == 201
+    assert client.get("/api/state", headers={"origin": "https://evil.example"}).status_code == 200
+
+
+def test_a_network_service_relies_on_its_secret_not_on_names(tmp_path: Path):
+    settings = make_settings(tmp_path, host="0.0.0.0", experimenter_secret="s3cret-for-tests")
+    with TestClient(create_app(settings), base_url="http://lab-pc.example") as c:
+        headers = {"authorization": "Bearer s3cret-for-tests", "origin": "http://lab-pc.example"}
+        assert c.get("/api/sessions", headers=headers).status_code == 200

@@ -298,9 +298,9 @@ def test_pairing_gives_a_url_and_its_qr_code(client: TestClient):
     sid = new_session(client)["id"]
     body = ok(client.post(f"/api/sessions/{sid}/tablet"))
     assert body["session_id"] == sid
-    assert body["url"].startswith(f"http://testserver/tablet/{sid}#token=")
+    assert body["url"].startswith(f"http://127.0.0.1/tablet/{sid}#token=")
     assert body["qr_svg"] == segno.make(body["url"], error="m").svg_inline(scale=5, border=2)
-    assert body["warning"] is None  # "testserver" is no loopback address
+    assert "cannot reach" in body["warning"]  # opened at 127.0.0.1: no tablet reaches that
     tablet = view(client, sid)["tablet"]
     assert tablet["paired"] is True and tablet["paired_at"] is not None
     # Pairing again replaces the token.

@@ -39,7 +39,7 @@ def events(client: TestClient, kind: str) -> list[dict]:
 
 def test_driving_moves_the_arm_and_the_dial_sets_alpha(client: TestClient):
     start_trial(client, alpha_mode="dial", alpha=0.5)
-    with client.websocket_connect("/ws/input?name=driver") as ws:
+    with client.websocket_connect("ws://127.0.0.1/ws/input?name=driver") as ws:
         lease = receive(ws, "lease")
         assert lease["driver"] is True
         x0 = client.get("/api/state").json()["p_tcp"][0]
@@ -57,7 +57,7 @@ def test_driving_moves_the_arm_and_the_dial_sets_alpha(client: TestClient):
 
 def test_stale_input_stops_the_arm(client: TestClient):
     start_trial(client, alpha_mode="fixed", alpha=0.0)
-    with client.websocket_connect("/ws/input") as ws:
+    with client.websocket_connect("ws://127.0.0.1/ws/input") as ws:
         receive(ws, "lease")
         for _ in range(30):
             ws.send_text(json.dumps({**NEUTRAL, "y": 1.0}))
@@ -94,7 +94,7 @@ def test_stale_input_stops_the_arm(client: TestClient):
 def test_bad_input_is_refused_logged_and_never_moves_the_arm(client: TestClient, message, error):
     start_trial(client, alpha_mode="fixed", alpha=0.0)
     before = len(events(client, "input_rejected"))
-    with client.websocket_connect("/ws/input?name=bad") as ws:
+    with client.websocket_connect("ws://127.0.0.1/ws/input?name=bad") as ws:
         receive(ws, "lease")
         ws.send_text(message)
         reply = receive(ws, "error")
@@ -106,7 +106,7 @@ def test_bad_input_is_refused_logged_and_never_moves_the_arm(client: TestClient,
 
 
 def test_oversized_message_closes_the_connection(client: TestClient):
-    with client.websocket_connect("/ws/input") as ws:
+    with client.websocket_connect("ws://127.0.0.1/ws/input") as ws:
         receive(ws, "lease")
         ws.send_text(json.dumps({**NEUTRAL, "pad": "x" * 10_000}))
         with pytest.raises(WebSocketDisconnect) as info:
@@ -117,9 +117,9 @@ def test_oversized_message_closes_the_connection(client: TestClient):
 
 def test_only_the_lease_holder_drives_and_the_experimenter_can_take_over(client: TestClient):
     start_trial(client, alpha_mode="fixed", alpha=0.0)
-    with client.websocket_connect("/ws/input?name=first") as first:
+    with client.websocket_connect("ws://127.0.0.1/ws/input?name=first") as first:
         assert receive(first, "lease")["driver"] is True
-        with client.websocket_connect("/ws/input?name=second") as second:
+        with client.websocket_connect("ws://127.0.0.1/ws/input?name=second") as second:
             lease = receive(second, "lease")
             assert lease["driver"] is False
             second.send_text(json.dumps({**NEUTRAL, "y": 1.0}))
