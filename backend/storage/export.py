@@ -221,32 +221,6 @@ def _sample_codebook() -> list[CodebookEntry]:
     return out
 
 
-#: The trials.csv columns of the export before the study tables (their order is kept; the
-#: study's columns follow in table order, then ``participant_code``).
-_TRIAL_COLUMNS_BEFORE_STUDY: Final[tuple[str, ...]] = (
-    "id",
-    "task",
-    "goal",
-    "alpha_mode",
-    "alpha_initial",
-    "control_rate_hz",
-    "robot",
-    "settings",
-    "session_id",
-    "phase",
-    "step",
-    "started_at",
-    "ended_at",
-    "status",
-    "grasp_success",
-    "duration_s",
-    "path_length_m",
-    "alpha_mean",
-    "alpha_std",
-    "alpha_changes",
-    "theta_d_mean_rad",
-    "samples_count",
-)
 #: Columns of ``sessions`` never exported (the tablet's token, even hashed, is a credential).
 _SESSION_SECRET_COLUMNS: Final = frozenset({"tablet_token_sha256"})
 #: The demographics items, one participants.csv column each (the instrument's item ids).
@@ -272,8 +246,7 @@ FILE_COLUMNS: Final[dict[str, tuple[str, ...]]] = {
         "participant_code",
     ),
     "trials.csv": (
-        *_TRIAL_COLUMNS_BEFORE_STUDY,
-        *(c for c in TRIAL_COLUMNS if c not in _TRIAL_COLUMNS_BEFORE_STUDY),
+        *TRIAL_COLUMNS,
         "participant_code",
     ),
     "survey_responses.csv": (*SURVEY_RESPONSE_COLUMNS, "participant_code"),

@@ -148,12 +148,6 @@ class Trial(Base):
     )
     phase: Mapped[str | None] = mapped_column(String(64), nullable=True)
     step: Mapped[str | None] = mapped_column(String(64), nullable=True)
-    round: Mapped[int | None] = mapped_column(Integer, nullable=True)
-    pair_position: Mapped[int | None] = mapped_column(Integer, nullable=True)
-    delta: Mapped[float | None] = mapped_column(Double, nullable=True)
-    alpha_shown: Mapped[bool | None] = mapped_column(Boolean, nullable=True)
-    data_collection: Mapped[bool | None] = mapped_column(Boolean, nullable=True)
-    attempt: Mapped[int | None] = mapped_column(Integer, nullable=True)
     # What happened.
     started_at: Mapped[dt.datetime] = mapped_column(UTCDateTime)
     ended_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime, nullable=True)
@@ -166,6 +160,14 @@ class Trial(Base):
     alpha_changes: Mapped[int | None] = mapped_column(Integer, nullable=True)
     theta_d_mean_rad: Mapped[float | None] = mapped_column(Double, nullable=True)
     samples_count: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    # The plan's coordinates of a study trial (added with the study: after the rest, in
+    # the order the migration appended them, which the export's columns keep).
+    round: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    pair_position: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    delta: Mapped[float | None] = mapped_column(Double, nullable=True)
+    alpha_shown: Mapped[bool | None] = mapped_column(Boolean, nullable=True)
+    data_collection: Mapped[bool | None] = mapped_column(Boolean, nullable=True)
+    attempt: Mapped[int | None] = mapped_column(Integer, nullable=True)
     # What the experimenter confirmed (study trials): the success they accepted for the
     # step (NULL: not confirmed, e.g. re-run after an interruption).
     success_confirmed: Mapped[bool | None] = mapped_column(Boolean, nullable=True)
