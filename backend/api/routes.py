@@ -200,8 +200,10 @@ def export(rt: RuntimeDep) -> FileResponse:
     """Every table as CSV with its codebook, in one zip file.
 
     The export is written to a temporary folder and zipped on disk, then sent
-    from the file, so memory stays flat whatever the size of the study.
+    from the file, so memory stays flat whatever the size of the study. It is
+    refused (409) while a session is in its blind perception test.
     """
+    rt.study.refuse_while_blind("the export")  # a StudyError: 409 with what to do
     tmp = Path(tempfile.mkdtemp(prefix="soalab-export-"))
     try:
         csv_dir = tmp / "csv"

@@ -210,10 +210,11 @@ class StudyService:
         return self._participant_out(row)
 
     def plan(self, participant_id: int) -> Plan:
-        """A participant's stored plan (unblinded: for the protocol's records)."""
+        """A participant's stored plan, alphas included (refused while their session is blind)."""
         row = self.store.participant(participant_id)
         if row is None:
             raise NotFoundError(f"no participant {participant_id}")
+        self.refuse_while_blind("the plan", participant_id)
         return load_plan(row["plan"])
 
     @staticmethod
@@ -464,6 +465,25 @@ class StudyService:
                     )
                     self._transition(row, action)
                     return
+
+    def blind_sessions(self, participant_id: int | None = None) -> list[int]:
+        """Active sessions (of a participant) whose experimenter is blind to alpha right now."""
+        return [
+            row.id
+            for row in self.store.sessions("active")
+            if (participant_id is None or row.participant_id == participant_id)
+            and is_blind(runner.current_step(row.plan, row.state), row.state)
+        ]
+
+    def refuse_while_blind(self, what: str, participant_id: int | None = None) -> None:
+        """``ConflictError`` when showing ``what`` (which holds alphas) would unblind someone."""
+        blind = self.blind_sessions(participant_id)
+        if blind:
+            ids = ", ".join(map(str, blind))
+            raise ConflictError(
+                f"{what} shows every alpha, and session {ids} is in the blind perception "
+                "test: open it after the test, or unblind the session (with a reason) first"
+            )
 
     def mask_trials(self, trials: list[dict[str, Any]]) -> list[dict[str, Any]]:
         """Trials as the panel may list them: perception-test alphas hidden while blind."""

@@ -7,6 +7,7 @@ needed; every refusal is checked for its status and for a message that says why.
 from __future__ import annotations
 
 import itertools
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -14,7 +15,9 @@ import segno
 from fastapi.testclient import TestClient
 
 from backend.control.service import wait_until
+from backend.main import create_app
 from backend.study.instruments import INSTRUMENTS
+from tests.api.conftest import make_settings
 
 SEED = 1
 _codes = itertools.count(1)
@@ -440,3 +443,26 @@ def test_perception_trials_are_blinded_in_the_trial_list(client: TestClient):
     refused(act(client, sid, "rerun"), 409, "needs a reason")
     rerun = ok(act(client, sid, "rerun", reason="the participant sneezed"))
     assert (rerun["stage"], rerun["attempt"]) == ("ready", 2)
+
+
+def test_the_export_and_the_plan_wait_until_the_blind_test_is_over(tmp_path: Path):
+    # A service of its own: other tests leave sessions of the shared one in the blind test.
+    with TestClient(create_app(make_settings(tmp_path)), base_url="http://127.0.0.1") as client:
+        _export_and_plan_wait_for_the_blind_test(client)
+
+
+def _export_and_plan_wait_for_the_blind_test(client: TestClient) -> None:
+    sid = new_session(client)["id"]
+    pid = view(client, sid)["participant_id"]
+    assert client.get("/api/export").status_code == 200
+    skip_to(client, sid, "perception/round-1/trial-1")
+    for path in ("/api/export", f"/api/participants/{pid}/plan"):
+        res = client.get(path)
+        assert res.status_code == 409, path
+        assert f"session {sid} is in the blind perception test" in res.json()["detail"]
+    ok(act(client, sid, "unblind", reason="the analysis needs the plan"))
+    assert client.get(f"/api/participants/{pid}/plan").status_code == 200
+    assert client.get("/api/export").status_code == 200
+    ok(act(client, sid, "blind"))
+    skip_to(client, sid, "final_training/intro")  # past the test: nothing left to hide
+    assert client.get("/api/export").status_code == 200
