@@ -46,6 +46,19 @@
     say(`trial ${res.id} aborted`, true);
     refreshTrials();
   }));
+  // The export holds every alpha: the server refuses it during a blind perception test.
+  // Say why here rather than let the browser save the refusal as a broken zip.
+  $("export").addEventListener("click", (ev) => {
+    ev.preventDefault();
+    guarded(async () => {
+      const blind = (await api("GET", "/api/sessions")).filter((s) => s.alpha_blind);
+      if (blind.length) {
+        throw new Error(`session ${blind.map((s) => s.id).join(", ")} is in the blind perception ` +
+          "test: export after it, or unblind the session (with a reason) first");
+      }
+      window.location.href = $("export").href;
+    });
+  });
   $("reset").addEventListener("click", () => guarded(async () => {
     const spec = selectedSpec();
     await api("POST", "/api/scene/reset", { task: spec.task, goal: spec.goal });

@@ -267,6 +267,7 @@ class StudyService:
                 "steps_total": len(r.plan.steps),
                 "stage": r.state.stage,
                 "paused": r.state.paused,
+                "alpha_blind": is_blind(runner.current_step(r.plan, r.state), r.state),
                 "started_at": r.started_at,
             }
             for r in self.store.sessions()

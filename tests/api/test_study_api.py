@@ -455,7 +455,10 @@ def _export_and_plan_wait_for_the_blind_test(client: TestClient) -> None:
     sid = new_session(client)["id"]
     pid = view(client, sid)["participant_id"]
     assert client.get("/api/export").status_code == 200
+    listed = lambda: {x["id"]: x["alpha_blind"] for x in ok(client.get("/api/sessions"))}  # noqa: E731
+    assert listed() == {sid: False}
     skip_to(client, sid, "perception/round-1/trial-1")
+    assert listed() == {sid: True}  # what the panel's download button checks
     for path in ("/api/export", f"/api/participants/{pid}/plan"):
         res = client.get(path)
         assert res.status_code == 409, path
