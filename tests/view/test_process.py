@@ -77,6 +77,10 @@ def test_the_participant_display_follows_the_twin_and_shows_alpha(
 ) -> None:
     with ViserProbe(HOST, view.participant_port, with_arrays=False) as browser:
         browser.initial_state()
+        # Two bursts, each shown before the next: the view takes the newest frame when it
+        # polls, so one fast burst may be shown as a single frame.
+        drive(view, twin, steps=20, alpha=0.2)
+        assert wait_until(lambda: settled(view))
         drive(view, twin, alpha=0.37)
         assert wait_until(lambda: settled(view))
         live = browser.read_for(0.3)
