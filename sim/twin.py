@@ -16,7 +16,6 @@ ctrl) followed by ``mj_step1`` (positions and velocities of the next state).
 
 from __future__ import annotations
 
-import enum
 import logging
 import math
 from dataclasses import dataclass
@@ -27,6 +26,7 @@ import numpy.typing as npt
 
 from sim import scene, tasks
 from sim.cartesian import CartesianVelocityController, ControllerConfig
+from sim.grasp_phase import GraspPhase
 
 _log = logging.getLogger(__name__)
 
@@ -37,27 +37,6 @@ GRIPPER_OPEN_CTRL = 0.0
 GRIPPER_CLOSED_CTRL = 255.0
 #: Finger pad collision boxes: half thickness (m), to turn pad centres into faces.
 _PAD_HALF_THICKNESS_M = 0.004
-
-
-class GraspPhase(enum.Enum):
-    """Where the grasp action stands (the paper's button press: approach, close, lift)."""
-
-    IDLE = "idle"
-    APPROACH = "approach"
-    CLOSE = "close"
-    LIFT = "lift"
-    SUCCEEDED = "succeeded"
-    FAILED = "failed"
-
-    @property
-    def running(self) -> bool:
-        """Whether the grasp action is moving the arm (user commands are ignored)."""
-        return self in (GraspPhase.APPROACH, GraspPhase.CLOSE, GraspPhase.LIFT)
-
-    @property
-    def finished(self) -> bool:
-        """Whether the grasp action has ended with a verdict."""
-        return self in (GraspPhase.SUCCEEDED, GraspPhase.FAILED)
 
 
 @dataclass(frozen=True)

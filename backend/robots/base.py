@@ -10,12 +10,13 @@ the Gen3's Kortex twist commands run at about 40 Hz), and the loop runs at it.
 
 from __future__ import annotations
 
-import enum
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+
+from sim.grasp_phase import GraspPhase  # part of the interface: drivers report these
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -26,27 +27,6 @@ class RobotError(RuntimeError):
 
 class RobotNotConnectedError(RobotError):
     """A call that needs a connection came before ``connect()`` or after ``disconnect()``."""
-
-
-class GraspPhase(enum.Enum):
-    """Where the grasp action stands: the paper's button press runs approach, close, lift."""
-
-    IDLE = "idle"
-    APPROACH = "approach"
-    CLOSE = "close"
-    LIFT = "lift"
-    SUCCEEDED = "succeeded"
-    FAILED = "failed"
-
-    @property
-    def running(self) -> bool:
-        """Whether the grasp action is moving the arm (user commands are ignored)."""
-        return self in (GraspPhase.APPROACH, GraspPhase.CLOSE, GraspPhase.LIFT)
-
-    @property
-    def finished(self) -> bool:
-        """Whether the grasp action has ended with a verdict."""
-        return self in (GraspPhase.SUCCEEDED, GraspPhase.FAILED)
 
 
 @dataclass(slots=True)

@@ -9,11 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from backend.robots.base import FloatArray, GraspPhase, Robot, RobotState
-from sim.twin import GraspPhase as SimGraspPhase
+from backend.robots.base import FloatArray, Robot, RobotState
 from sim.twin import Twin
-
-_PHASES = {phase: GraspPhase[phase.name] for phase in SimGraspPhase}
 
 
 class TwinRobot(Robot):
@@ -53,7 +50,7 @@ class TwinRobot(Robot):
         twin = self.twin
         t, p_tcp, quat_tcp, q, dq, opening = twin.read_all()
         return RobotState(
-            t, p_tcp, quat_tcp, q, dq, opening, _PHASES[twin.grasp_phase], twin.grasp_succeeded
+            t, p_tcp, quat_tcp, q, dq, opening, twin.grasp_phase, twin.grasp_succeeded
         )
 
     def _command_velocity(self, v_ee_base: FloatArray, dt: float) -> FloatArray:
