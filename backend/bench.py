@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import time
 from collections.abc import Callable
 from typing import Any
@@ -18,13 +19,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from backend.control.loop import (
-    ControlLoop,
-    LoopConfig,
-    RealTimeClock,
-    RunStats,
-    raise_thread_priority,
-)
+from backend.control.loop import ControlLoop, LoopConfig, RealTimeClock, RunStats
+from backend.control.realtime import CpuWakeupLatency, raise_thread_priority
 from backend.control.sample import Sample
 from backend.control.scripted_trial import run_scripted_trial
 from backend.inputs.scripted import DialPolicy, ParticipantProfile, ScriptedParticipant
@@ -97,13 +93,46 @@ def measure_floor_ns(
     return out
 
 
-def bench_loop(seconds: float = 60.0, rate_hz: float = 500.0, *, seed: int = 0) -> dict[str, Any]:
+def steal_time_s() -> float | None:
+    """CPU time the hypervisor has taken from this virtual machine since boot (s, all CPUs).
+
+    The ``steal`` column of ``/proc/stat`` (Linux; in USER_HZ ticks of 10 ms);
+    None where there is no such file.
+    """
+    try:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()
+    except OSError:
+        return None
+    if len(fields) < 9 or fields[0] != "cpu":
+        return None
+    return int(fields[8]) / os.sysconf("SC_CLK_TCK")
+
+
+def bench_loop(
+    seconds: float = 60.0,
+    rate_hz: float = 500.0,
+    *,
+    seed: int = 0,
+    cpu_wakeup_latency_us: int = 0,
+) -> dict[str, Any]:
     """Run the real-time loop on the twin for ``seconds``, driven by the scripted participant.
 
     The participant shuttles between the start pose and the `cylinder`/`far`
     goal, turning its dial now and then, never grasping, so the arm keeps
-    moving for the whole run.
+    moving for the whole run. As in ``soalab serve``, the thread runs under
+    SCHED_FIFO and a CPU wake-up latency limit of ``cpu_wakeup_latency_us`` is
+    held throughout, floors included (-1: no request).
     """
+    if cpu_wakeup_latency_us < 0:
+        return _bench_loop(seconds, rate_hz, seed, latency=None)
+    with CpuWakeupLatency(cpu_wakeup_latency_us) as latency:
+        return _bench_loop(seconds, rate_hz, seed, latency=latency)
+
+
+def _bench_loop(
+    seconds: float, rate_hz: float, seed: int, *, latency: CpuWakeupLatency | None
+) -> dict[str, Any]:
     robot = ProfiledTwinRobot(control_rate_hz=rate_hz)
     robot.connect()
     robot.reset("cylinder", "far")
@@ -146,12 +175,20 @@ def bench_loop(seconds: float = 60.0, rate_hz: float = 500.0, *, seed: int = 0) 
         on_tick=on_tick,
     )
     raise_thread_priority()  # as the service's control thread runs
+    steal0 = steal_time_s()
     stats = loop.run(duration_s=seconds)
+    steal1 = steal_time_s()
     floor_ns += measure_floor_ns(floor_twin, 1000, substeps, paced_hz=rate_hz)
     hot_ns += measure_floor_ns(floor_twin, 2000, substeps)
     robot.disconnect()
     figures = _loop_figures(stats, rate_hz, timings, robot, floor_ns, legs[0])
     figures["floor_back_to_back_us"] = {"p50": float(np.percentile(np.asarray(hot_ns) / 1e3, 50))}
+    figures["cpu_wakeup_latency_us"] = (
+        latency.limit_us if latency is not None and latency.active else None
+    )
+    figures["steal_ms"] = (
+        None if steal0 is None or steal1 is None else round((steal1 - steal0) * 1e3, 1)
+    )
     return figures
 
 
@@ -185,6 +222,9 @@ def _loop_figures(
         "seconds": span,
         "ticks": stats.ticks,
         "missed_ticks": stats.missed_ticks,
+        # Why: the loop's own thread was busy, or it was held off the CPU (see RunStats).
+        "missed_ticks_busy": stats.missed_ticks_busy,
+        "missed_ticks_waiting": stats.missed_ticks_waiting,
         "period_jitter_ms": timing["period_jitter_ms"],
         "lateness_ms": timing["lateness_ms"],
         "tick_compute_us": {

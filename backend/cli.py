@@ -56,7 +56,12 @@ def _emit(figures: dict[str, Any], title: str, as_json: bool) -> None:
 
 def _cmd_bench_loop(args: argparse.Namespace) -> int:
     print(f"running the {args.rate:g} Hz real-time loop for {args.seconds:g} s ...", flush=True)
-    figures = bench_loop(seconds=args.seconds, rate_hz=args.rate, seed=args.seed)
+    figures = bench_loop(
+        seconds=args.seconds,
+        rate_hz=args.rate,
+        seed=args.seed,
+        cpu_wakeup_latency_us=args.cpu_wakeup_latency_us,
+    )
     _emit(figures, "bench loop", args.json)
     return 0
 
@@ -185,6 +190,7 @@ def _settings(**flags: Any) -> Settings:
 def _cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn  # noqa: PLC0415
 
+    from backend.control.realtime import raise_service_priority  # noqa: PLC0415
     from backend.main import create_app  # noqa: PLC0415
 
     settings = _settings(
@@ -336,6 +342,13 @@ def build_parser() -> argparse.ArgumentParser:
     loop.add_argument("--seconds", type=_positive(float), default=60.0)
     loop.add_argument("--rate", type=_positive(float), default=500.0, help="Hz")
     loop.add_argument("--seed", type=int, default=0)
+    loop.add_argument(
+        "--cpu-wakeup-latency-us",
+        type=int,
+        default=0,
+        help="CPU wake-up latency limit held during the run, as `serve` does "
+        "(µs; default 0; -1: no request, to compare)",
+    )
     loop.add_argument("--json", action="store_true", help="last stdout line: one JSON object")
     loop.set_defaults(func=_cmd_bench_loop)
     bsim = bench.add_parser("sim", help="one scripted trial as fast as possible")

@@ -62,6 +62,13 @@ class Settings(BaseSettings):
         0.05, gt=0, le=0.1, description="writer commits at least this often"
     )
     ws_max_message_bytes: int = Field(4096, ge=256, le=1 << 20)
+    cpu_wakeup_latency_us: int = Field(
+        0,
+        ge=-1,
+        le=100_000,
+        description="while the loop runs, keep idle cores out of sleep states slower to "
+        "leave than this (µs; 0: cores poll, the fastest ticks; -1: no request)",
+    )
     experimenter_secret: SecretStr | None = Field(
         None,
         min_length=12,

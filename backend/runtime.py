@@ -64,6 +64,7 @@ class Runtime:
             else RealTimeClock(),
             settings_snapshot=settings.model_dump(mode="json"),
             rehearsal=settings.rehearsal,
+            cpu_wakeup_latency_us=settings.cpu_wakeup_latency_us,
         )
         self.study = StudyService(StudyStore(self.store.engine), self.service)
         cut = self.study.recover()

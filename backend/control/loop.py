@@ -17,7 +17,6 @@ from __future__ import annotations
 import gc
 import logging
 import math
-import os
 import threading
 import time
 from collections import deque
@@ -50,36 +49,6 @@ FloatArray = npt.NDArray[np.float64]
 _ZERO3 = np.zeros(3)
 _ZERO3.flags.writeable = False
 _ZERO_VEC: Vec3 = (0.0, 0.0, 0.0)
-
-
-#: SCHED_FIFO priority of the control thread where the OS allows it (1-99; 50 is the usual
-#: middle ground for a control loop, below the kernel's own interrupt threads).
-CONTROL_THREAD_RT_PRIORITY = 50
-
-
-def raise_thread_priority() -> None:
-    """Run the calling thread under SCHED_FIFO, so a busy machine cannot make it miss ticks.
-
-    Needs root or CAP_SYS_NICE; without them the loop runs at normal priority and says so.
-    Linux's real-time throttling (95 % by default) keeps a runaway loop from locking the
-    machine.
-    """
-    if not hasattr(os, "sched_setscheduler"):
-        log.info("no real-time scheduling on this OS; the control loop runs at normal priority")
-        return
-    try:
-        os.sched_setscheduler(
-            threading.get_native_id(),
-            os.SCHED_FIFO,
-            os.sched_param(CONTROL_THREAD_RT_PRIORITY),
-        )
-        log.info("control thread runs under SCHED_FIFO priority %d", CONTROL_THREAD_RT_PRIORITY)
-    except OSError as exc:
-        log.warning(
-            "could not give the control thread real-time priority (%s); it runs at normal "
-            "priority, so a busy machine may make it miss ticks (see README, 'Timing')",
-            exc,
-        )
 
 
 class Clock(Protocol):
@@ -210,6 +179,11 @@ class RunStats:
 
     ticks: int = 0
     missed_ticks: int = 0
+    #: Of ``missed_ticks``, those lost while the loop's thread was not running: it was on
+    #: a CPU for less than half of the late interval, so the OS or the hypervisor held it
+    #: off (or, in a service, another thread held the GIL). The rest were lost to the
+    #: loop's own work (a long tick, a garbage collection).
+    missed_ticks_waiting: int = 0
     #: Start time of each tick on the loop clock (s).
     tick_starts: MutableSequence[float] = field(default_factory=list)
     #: How late each tick started after its deadline (s).
@@ -233,6 +207,11 @@ class RunStats:
                 np.array(list(self.compute_ns)) / 1e3, 50, 99, with_max=True
             ),
         }
+
+    @property
+    def missed_ticks_busy(self) -> int:
+        """Missed ticks the loop's own thread was busy for (see ``missed_ticks_waiting``)."""
+        return self.missed_ticks - self.missed_ticks_waiting
 
     @classmethod
     def bounded(cls, n: int) -> RunStats:
@@ -417,9 +396,10 @@ class ControlLoop:
 
         A tick that cannot start before its successor's deadline is missed: the
         loop skips to the next deadline rather than bursting to catch up, and
-        counts it in ``RunStats.missed_ticks``. ``before_tick(t)`` runs on the
-        loop's thread before each tick (the place to apply requests from other
-        threads). The arm is stopped on return, whatever the reason (an
+        counts it in ``RunStats.missed_ticks`` (and, when its thread was mostly
+        off the CPU over the late interval, in ``missed_ticks_waiting``).
+        ``before_tick(t)`` runs on the loop's thread before each tick (the place
+        to apply requests from other threads). The arm is stopped on return, whatever the reason (an
         exception included).
         """
         stats = stats or RunStats()
@@ -433,6 +413,9 @@ class ControlLoop:
         # Deadlines inside the run: index i < n_window (every one is ticked or missed).
         n_window = math.inf if duration_s is None else math.ceil((duration_s - 1e-12) / period)
         self._stop.clear()
+        # Wall and thread CPU time at the last tick start: a late interval in which the
+        # thread ran for less than half the time was spent waiting, not computing.
+        wall_prev, cpu_prev = time.perf_counter(), time.thread_time()
         try:
             while not self._stop.is_set():
                 if max_ticks is not None and stats.ticks >= max_ticks:
@@ -442,11 +425,22 @@ class ControlLoop:
                 deadline = start + n * period
                 clock.sleep_until(deadline)
                 t = clock.now()
+                wall, cpu = time.perf_counter(), time.thread_time()
                 late = t - deadline
                 if late >= period:
                     skipped = int(min(late // period, n_window - n))
                     stats.missed_ticks += skipped
-                    log.warning("loop %.2f ms late: skipped %d tick(s)", late * 1e3, skipped)
+                    ran_s, span_s = cpu - cpu_prev, wall - wall_prev
+                    if ran_s < 0.5 * span_s:
+                        stats.missed_ticks_waiting += skipped
+                    log.warning(
+                        "loop %.2f ms late: skipped %d tick(s); the thread ran %.2f ms of the "
+                        "%.2f ms since its last tick",
+                        late * 1e3,
+                        skipped,
+                        ran_s * 1e3,
+                        span_s * 1e3,
+                    )
                     n += skipped
                     late -= skipped * period
                     if n >= n_window:  # the run's time is up: a tick now would lie past it
@@ -458,6 +452,7 @@ class ControlLoop:
                 stats.tick_starts.append(t)
                 stats.lateness.append(late)
                 stats.compute_ns.append(self.timing.total_ns)
+                wall_prev, cpu_prev = wall, cpu
                 n += 1
                 if until is not None and until(sample):
                     break

@@ -31,8 +31,8 @@ from backend.control.loop import (
     LoopConfig,
     RealTimeClock,
     RunStats,
-    raise_thread_priority,
 )
+from backend.control.realtime import CpuWakeupLatency, raise_thread_priority
 from backend.control.sample import Sample
 from backend.inputs.hub import InputHub
 from backend.inputs.scripted import DialPolicy, ParticipantProfile, ScriptedParticipant
@@ -163,8 +163,11 @@ class ControlService:
         clock: Clock | None = None,
         settings_snapshot: dict[str, Any] | None = None,
         rehearsal: bool = False,
+        cpu_wakeup_latency_us: int = -1,
     ) -> None:
         self.robot = robot
+        #: The CPU wake-up latency limit held while the loop runs (µs; -1: none).
+        self.cpu_wakeup_latency_us = cpu_wakeup_latency_us
         #: A scripted participant drives every trial (a dry run of the protocol, no people).
         self.rehearsal = rehearsal
         #: The scripted participant's eyes (a tick listener) while it drives a trial.
@@ -201,6 +204,7 @@ class ControlService:
         self.input_latency_s: deque[float] = deque(maxlen=30_000)
         self._last_t_read = math.nan
         self._missed_at_reset = 0
+        self._missed_waiting_at_reset = 0
         self._ticks_at_reset = 0
         self.loop = ControlLoop(
             robot,
@@ -265,8 +269,14 @@ class ControlService:
 
     def _run_loop(self) -> None:
         raise_thread_priority()
+        latency = (
+            CpuWakeupLatency(self.cpu_wakeup_latency_us)
+            if self.cpu_wakeup_latency_us >= 0
+            else contextlib.nullcontext()
+        )
         try:
-            self.loop.run(before_tick=self._apply_intents, stats=self.run_stats)
+            with latency:
+                self.loop.run(before_tick=self._apply_intents, stats=self.run_stats)
         except BaseException as exc:  # the loop died: say so loudly, keep the data
             self._loop_error = exc
             log.exception("control loop stopped by an error; the arm was stopped")
@@ -552,6 +562,7 @@ class ControlService:
         for series in (stats.tick_starts, stats.lateness, stats.compute_ns):
             series.clear()
         self._missed_at_reset = stats.missed_ticks
+        self._missed_waiting_at_reset = stats.missed_ticks_waiting
         self._ticks_at_reset = stats.ticks
         self.input_latency_s.clear()
 
@@ -569,6 +580,9 @@ class ControlService:
             "missed_ticks_total": self.run_stats.missed_ticks,
             "ticks_since_reset": self.run_stats.ticks - self._ticks_at_reset,
             "missed_ticks_since_reset": self.run_stats.missed_ticks - self._missed_at_reset,
+            "missed_ticks_waiting_since_reset": (
+                self.run_stats.missed_ticks_waiting - self._missed_waiting_at_reset
+            ),
             **stats.timing_figures(self.loop.config.period_s),
             "input_receipt_to_use_ms": percentiles(latency_ms, 50, 99, with_max=True),
         }

@@ -1,0 +1,168 @@
+"""What the operating system can do for the control thread: priority and wake-up latency.
+
+Three requests, the usual set-up of a Linux control computer, all optional
+(without root or ``CAP_SYS_NICE`` the service runs as before and the log says
+so):
+
+- ``raise_thread_priority``: the control thread runs under ``SCHED_FIFO``
+  (priority 50), so no ordinary process on the machine can delay its ticks.
+- ``raise_service_priority``: every other thread of the service runs under
+  ``SCHED_FIFO`` at priority 1, the lowest real-time one. The control thread
+  shares Python's GIL with the web server and the writer; when the OS parks a
+  thread that holds the GIL to run an ordinary process (the browser showing
+  the panel, say), the control thread waits for it: a priority inversion.
+  At priority 1 these threads still yield to the control thread, but no
+  ordinary process can park them. With the panel and the 3D view open in
+  Chromium on two cores, this took missed ticks from about 1.4 % to 0.1 %
+  (README, "Timing"). ``reset_to_normal_priority`` undoes it in a child
+  process (the 3D view), which would otherwise inherit it.
+- ``CpuWakeupLatency``: a PM QoS request (``/dev/cpu_dma_latency``) that keeps
+  idle cores out of sleep states slower to leave than the limit. At 0 µs an
+  idle core polls instead of halting. On a virtual machine a halted vCPU is
+  handed back to the host, and a loop that sleeps between ticks then runs each
+  tick from cold caches: here the tick cost falls by half (see README,
+  "Timing"). The request holds while the file stays open.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import struct
+import threading
+from types import TracebackType
+
+log = logging.getLogger(__name__)
+
+#: SCHED_FIFO priority of the control thread where the OS allows it (1-99; 50 is the usual
+#: middle ground for a control loop, below the kernel's own interrupt threads).
+CONTROL_THREAD_RT_PRIORITY = 50
+
+#: SCHED_FIFO priority of the service's other threads: the lowest real-time one, above
+#: every ordinary process and below the control thread.
+SERVICE_RT_PRIORITY = 1
+
+#: Linux's PM QoS interface for the CPU wake-up latency limit (an int32 in µs).
+CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
+
+
+def raise_thread_priority() -> None:
+    """Run the calling thread under SCHED_FIFO, so a busy machine cannot make it miss ticks.
+
+    Needs root or CAP_SYS_NICE; without them the loop runs at normal priority and says so.
+    Linux's real-time throttling (95 % by default) keeps a runaway loop from locking the
+    machine.
+    """
+    if not hasattr(os, "sched_setscheduler"):
+        log.info("no real-time scheduling on this OS; the control loop runs at normal priority")
+        return
+    try:
+        os.sched_setscheduler(
+            threading.get_native_id(),
+            os.SCHED_FIFO,
+            os.sched_param(CONTROL_THREAD_RT_PRIORITY),
+        )
+        log.info("control thread runs under SCHED_FIFO priority %d", CONTROL_THREAD_RT_PRIORITY)
+    except OSError as exc:
+        log.warning(
+            "could not give the control thread real-time priority (%s); it runs at normal "
+            "priority, so a busy machine may make it miss ticks (see README, 'Timing')",
+            exc,
+        )
+
+
+def raise_service_priority() -> bool:
+    """Run the calling thread, and every thread it starts from now on, at SCHED_FIFO 1.
+
+    Call it first thing in the service's main thread: threads inherit their
+    creator's policy, so the web server's, the writer's and the supervisor's
+    threads all get it. Returns whether the OS allowed it.
+    """
+    if not hasattr(os, "sched_setscheduler"):
+        return False
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(SERVICE_RT_PRIORITY))
+    except OSError as exc:
+        log.warning(
+            "could not give the service real-time priority (%s); a busy machine may hold "
+            "the control loop up through the threads it shares the GIL with "
+            "(see README, 'Timing')",
+            exc,
+        )
+        return False
+    log.info("service threads run under SCHED_FIFO priority %d", SERVICE_RT_PRIORITY)
+    return True
+
+
+def reset_to_normal_priority() -> None:
+    """Put every thread of the calling process back under the normal scheduler.
+
+    For a child of the service (the 3D view), which inherits the service's
+    priority, and whose imports may already have started threads (numpy's BLAS
+    pool) by the time it runs this.
+    """
+    if not hasattr(os, "sched_getscheduler"):
+        return
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        tids = [0]
+    for tid in tids:
+        try:
+            if os.sched_getscheduler(tid) != os.SCHED_OTHER:
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+        except OSError:  # the thread has ended
+            continue
+
+
+class CpuWakeupLatency:
+    """Hold a CPU wake-up latency limit of ``limit_us`` while the context is open.
+
+    ``with CpuWakeupLatency(0):`` keeps every core out of halting sleep states
+    for the duration; leaving the context (or the process ending) releases the
+    request. ``active`` says whether the OS took it; when it could not (no such
+    device, no permission) the loop runs all the same and the log says why.
+    """
+
+    def __init__(self, limit_us: int = 0, *, device: str = CPU_LATENCY_DEVICE) -> None:
+        if not 0 <= limit_us <= 2_000_000_000:
+            raise ValueError(f"limit_us must be within 0 .. 2e9 µs, got {limit_us}")
+        self.limit_us = limit_us
+        self.device = device
+        self._fd: int | None = None
+
+    @property
+    def active(self) -> bool:
+        """Whether the request is held now."""
+        return self._fd is not None
+
+    def __enter__(self) -> CpuWakeupLatency:
+        try:
+            fd = os.open(self.device, os.O_WRONLY)
+        except OSError as exc:
+            log.warning(
+                "could not request a CPU wake-up latency of %d µs (%s); ticks may run slower "
+                "after each sleep (see README, 'Timing')",
+                self.limit_us,
+                exc,
+            )
+            return self
+        try:
+            os.write(fd, struct.pack("=i", self.limit_us))
+        except OSError as exc:
+            os.close(fd)
+            log.warning("the CPU wake-up latency request was refused (%s)", exc)
+            return self
+        self._fd = fd
+        log.info("holding a CPU wake-up latency limit of %d µs", self.limit_us)
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
