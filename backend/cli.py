@@ -213,6 +213,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         flush=True,
     )
     logging.getLogger("backend").setLevel(logging.INFO)  # a service logs its life cycle
+    # Before any thread starts, so that all of the service's threads inherit it.
+    raise_service_priority()
     # uvicorn shuts down gracefully on SIGTERM, then restores the handler it found and
     # raises the signal again; this handler makes that last step a clean exit (status 0).
     signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(0))

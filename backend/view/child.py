@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from typing import Any
 
+from backend.control.realtime import reset_to_normal_priority
 from backend.view.channel import ChannelFrame, FrameChannel
 from backend.view.displays import ExperimenterDisplay, ParticipantDisplay
 from backend.view.frame import ViewFrame
@@ -214,6 +215,7 @@ def run_view_process(conn: Connection, cfg: ViewConfig) -> None:
     """The view process's main: serve both displays from the channel (see the module doc)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     logging.basicConfig(level=cfg.log_level, format=_LOG_FORMAT, stream=sys.stderr, force=True)
+    reset_to_normal_priority()  # the service's real-time priority is for its own threads
     if cfg.nice:
         try:
             os.nice(cfg.nice)
