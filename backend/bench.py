@@ -33,6 +33,9 @@ from sim.twin import Twin
 
 log = logging.getLogger(__name__)
 
+_ZERO3 = np.zeros(3)
+_ZERO3.flags.writeable = False
+
 
 class ProfiledTwinRobot(TwinRobot):
     """The twin driver, timing its IK and its physics separately on every command."""
@@ -44,10 +47,10 @@ class ProfiledTwinRobot(TwinRobot):
 
     def _command_velocity(self, v_ee_base: FloatArray, dt: float) -> FloatArray:
         twin = self.twin
-        if twin.grasp_phase.name in ("APPROACH", "CLOSE", "LIFT"):
+        if twin.grasp_phase.running:
             return twin.step(v_ee_base, dt)
         ik = physics = 0
-        sent = np.zeros(3)
+        sent = _ZERO3
         for _ in range(round(dt / self.timestep_s)):
             t0 = time.perf_counter_ns()
             sent = twin.ik_step(v_ee_base)
@@ -58,7 +61,7 @@ class ProfiledTwinRobot(TwinRobot):
             physics += t2 - t1
         self.ik_ns.append(ik)
         self.physics_ns.append(physics)
-        return sent
+        return sent.copy()  # as TwinRobot does: ik_step's result is the controller's buffer
 
 
 def measure_floor_ns(
