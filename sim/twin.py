@@ -86,6 +86,14 @@ class _Scene:
     gripper_act: int
     finger_dof: int
     tee_mocap: int  # -1 when the task has no tee
+    # Views into ``data`` made once (its buffers live as long as it does): indexing MjData
+    # anew costs a view per read, several per control tick.
+    tcp_xpos: FloatArray
+    tcp_xmat: FloatArray
+    arm_qpos: FloatArray
+    arm_qvel: FloatArray
+    left_pad_xpos: FloatArray
+    right_pad_xpos: FloatArray
 
 
 def _make_scene(model: mujoco.MjModel, controller_config: ControllerConfig) -> _Scene:
@@ -103,21 +111,30 @@ def _make_scene(model: mujoco.MjModel, controller_config: ControllerConfig) -> _
     if any(model.body(i).name == scene.TEE_BODY for i in range(model.nbody)):
         tee_mocap = int(model.body_mocapid[model.body(scene.TEE_BODY).id])
     finger_joint = model.joint(scene.GRIPPER_PREFIX + "right_driver_joint").id
+    site_id = int(model.site(scene.TCP_SITE).id)
+    left_pad1 = int(model.geom(scene.LEFT_PAD_GEOMS[0]).id)
+    right_pad1 = int(model.geom(scene.RIGHT_PAD_GEOMS[0]).id)
     return _Scene(
         model=model,
         data=data,
         controller=controller,
-        site_id=int(model.site(scene.TCP_SITE).id),
+        site_id=site_id,
         object_body=obj,
         object_qpos=int(model.jnt_qposadr[model.joint(scene.OBJECT_JOINT).id]),
         object_geoms=geoms,
         left_pads=frozenset(int(model.geom(g).id) for g in scene.LEFT_PAD_GEOMS),
         right_pads=frozenset(int(model.geom(g).id) for g in scene.RIGHT_PAD_GEOMS),
-        left_pad1=int(model.geom(scene.LEFT_PAD_GEOMS[0]).id),
-        right_pad1=int(model.geom(scene.RIGHT_PAD_GEOMS[0]).id),
+        left_pad1=left_pad1,
+        right_pad1=right_pad1,
         gripper_act=int(model.actuator(scene.GRIPPER_ACTUATOR).id),
         finger_dof=int(model.jnt_dofadr[finger_joint]),
         tee_mocap=tee_mocap,
+        tcp_xpos=data.site_xpos[site_id],
+        tcp_xmat=data.site_xmat[site_id],
+        arm_qpos=data.qpos[:7],
+        arm_qvel=data.qvel[:7],
+        left_pad_xpos=data.geom_xpos[left_pad1],
+        right_pad_xpos=data.geom_xpos[right_pad1],
     )
 
 
@@ -239,16 +256,14 @@ class Twin:
         of their combined cost.
         """
         s = self._s
-        d = s.data
-        sid = s.site_id
         quat = np.empty(4)
-        mujoco.mju_mat2Quat(quat, d.site_xmat[sid])
+        mujoco.mju_mat2Quat(quat, s.tcp_xmat)
         return (
-            float(d.time),
-            d.site_xpos[sid].copy(),
+            float(s.data.time),
+            s.tcp_xpos.copy(),
             quat,
-            d.qpos[:7].copy(),
-            d.qvel[:7].copy(),
+            s.arm_qpos.copy(),
+            s.arm_qvel.copy(),
             self.gripper_opening(),
         )
 
@@ -271,10 +286,9 @@ class Twin:
     def gripper_opening(self) -> float:
         """Distance between the finger pads' inner faces along the closing axis (m; ~0.085 open)."""
         s = self._s
-        d = s.data
-        lx, ly, lz = d.geom_xpos[s.left_pad1].tolist()
-        rx, ry, rz = d.geom_xpos[s.right_pad1].tolist()
-        m = d.site_xmat[s.site_id].tolist()  # row-major; column 1 = the TCP's y (closing) axis
+        lx, ly, lz = s.left_pad_xpos.tolist()
+        rx, ry, rz = s.right_pad_xpos.tolist()
+        m = s.tcp_xmat.tolist()  # row-major; column 1 = the TCP's y (closing) axis
         gap_along_y = (lx - rx) * m[1] + (ly - ry) * m[4] + (lz - rz) * m[7]
         return abs(gap_along_y) - 2.0 * _PAD_HALF_THICKNESS_M
 
