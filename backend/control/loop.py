@@ -22,6 +22,7 @@ import time
 from collections import deque
 from collections.abc import Callable, MutableSequence
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from typing import Protocol
 
 import numpy as np
@@ -37,7 +38,7 @@ from backend.control.arbitration import (
 from backend.control.limits import Workspace, clamp_speed3, clamp_to_workspace3, is_stale
 from backend.control.sample import Sample
 from backend.inputs.joystick import DEFAULT_DEADZONE, joystick_to_velocity3
-from backend.inputs.state import InputSource
+from backend.inputs.state import InputSource, InputState
 from backend.robots.base import Robot
 from backend.stats import percentiles
 from backend.storage.recorder import Recorder
@@ -148,7 +149,7 @@ class LoopConfig:
             values = ", ".join(f"{n}={getattr(self, n)!r}" for n in bad)
             raise ValueError(f"invalid loop settings: {values}")
 
-    @property
+    @cached_property
     def period_s(self) -> float:
         """The control period (s)."""
         return 1.0 / self.rate_hz
@@ -257,6 +258,11 @@ class ControlLoop:
             else self.config.alpha_initial
         )
         self._grasp_was_down = False
+        # a_user of the newest input: the stick changes at the input's rate (a browser
+        # page sends at its frame rate), not at every tick.
+        self._a_user: Vec3 = _ZERO_VEC
+        self._a_user_input: InputState | None = None
+        self._a_user_config: LoopConfig | None = None
         self._stop = threading.Event()
         #: While True (the emergency stop), every tick commands zero and no grasp starts.
         self.halted = False
@@ -317,7 +323,13 @@ class ControlLoop:
         if invalid_state:
             p_tcp = _ZERO_VEC
         p_goal = self._p_goal3
-        a_user = _ZERO_VEC if inp is None else joystick_to_velocity3(inp, cfg.v_max, cfg.deadzone)
+        if inp is None:
+            a_user = _ZERO_VEC
+        elif inp is self._a_user_input and cfg is self._a_user_config:
+            a_user = self._a_user  # the same input as the last tick's: inputs are immutable
+        else:
+            a_user = joystick_to_velocity3(inp, cfg.v_max, cfg.deadzone)
+            self._a_user, self._a_user_input, self._a_user_config = a_user, inp, cfg
         a_robot = robot_command3(p_tcp, p_goal, cfg.v_max, cfg.slow_radius, cfg.goal_tol)
         grasping = state.grasp_phase.running
         halted = self.halted

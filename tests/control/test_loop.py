@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from backend.control.loop import ControlLoop, LoopConfig, RealTimeClock, SimulatedClock
 from backend.control.scripted_trial import run_scripted_trial
+from backend.inputs.joystick import joystick_to_velocity
 from backend.inputs.scripted import DialPolicy, ParticipantProfile
 from backend.inputs.state import InputState, LatestInput
 from backend.robots.base import RobotNotConnectedError
@@ -206,3 +208,22 @@ def test_every_deadline_of_a_run_is_ticked_or_missed_once_even_when_late_at_the_
     assert stats.ticks + stats.missed_ticks == 150
     assert stats.missed_ticks == min(2, 150 - late_index)
     assert all(s.t < 0.3 for s in loop.recorder.samples)  # type: ignore[attr-defined]
+
+
+def test_a_user_follows_every_new_input_and_the_speed_limit_in_force(twin_robot):
+    """a_user is worked out once per input; a new input or new settings recompute it."""
+    twin_robot.reset("cylinder", "near")
+    box = LatestInput()
+    loop = ControlLoop(
+        twin_robot, box, MemoryRecorder(), goal_position("cylinder", "near"), clock=SimulatedClock()
+    )
+    forward = InputState(x=0.0, y=0.8, twist=0.0, grasp=False, alpha=0.0, t_read=0.0)
+    left = InputState(x=-0.6, y=0.0, twist=0.3, grasp=False, alpha=0.0, t_read=0.002)
+    t = 0.0
+    for inp, v_max in [(forward, 0.1), (forward, 0.1), (left, 0.1), (left, 0.05), (forward, 0.05)]:
+        box.put(inp)
+        loop.config = replace(loop.config, v_max=v_max)
+        sample = loop.tick(t)
+        expected = joystick_to_velocity(inp, v_max=v_max)
+        assert np.allclose(sample.a_user, expected), (inp, v_max)
+        t += PERIOD
