@@ -1,0 +1,45 @@
+"""The control benchmarks' output: the figures they promise, as the last line of JSON.
+
+They run as the command line runs them, in a process of their own (bench loop
+raises its thread to real-time priority). Nothing here judges the times.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+
+def _bench(*args: str) -> tuple[str, dict]:
+    done = subprocess.run(
+        [sys.executable, "-m", "backend.cli", "bench", *args, "--json"],
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=300,
+    )
+    lines = done.stdout.strip().splitlines()
+    return done.stdout, json.loads(lines[-1])
+
+
+def test_bench_loop_prints_every_figure_it_promises():
+    out, figures = _bench("loop", "--seconds", "1")
+    assert "running the 500 Hz real-time loop" in out
+    assert figures["rate_hz_target"] == 500.0
+    assert figures["ticks"] + figures["missed_ticks"] >= 495  # every deadline of 1 s at 500 Hz
+    assert figures["missed_ticks"] == figures["missed_ticks_busy"] + figures["missed_ticks_waiting"]
+    assert set(figures["period_jitter_ms"]) == {"p50", "p99", "max"}
+    compute = figures["tick_compute_us"]
+    assert {"p50", "p99"} <= set(compute)
+    assert set(compute["split"]) >= {"physics", "ik", "arbitration_and_limits", "recording"}
+    assert figures["floor_us"]["p50"] > 0
+    ratio = compute["p50"] / figures["floor_us"]["p50"]
+    assert abs(figures["compute_ratio_to_floor"] - ratio) < 1e-9
+    assert figures["floor_back_to_back_us"]["p50"] > 0
+
+
+def test_bench_sim_prints_the_real_time_factor():
+    _, figures = _bench("sim")
+    assert figures["realtime_factor"] == figures["simulated_s"] / figures["wall_s"]
+    assert figures["grasp_succeeded"] is True
