@@ -8,7 +8,9 @@ recorder hands them to a writer thread.
 
 from __future__ import annotations
 
-from typing import Protocol
+import dataclasses
+import operator
+from typing import Any, Protocol
 
 from backend.control.sample import Sample
 
@@ -21,18 +23,39 @@ class Recorder(Protocol):
         ...
 
 
+#: A sample's fields in order: ``Sample(*_as_row(sample))`` rebuilds it.
+_as_row = operator.attrgetter(*(f.name for f in dataclasses.fields(Sample)))
+
+
 class MemoryRecorder:
-    """Keeps every sample in memory, in order."""
+    """Keeps every sample in memory, in order.
+
+    Each sample is kept as a plain tuple of its fields. A tuple holding only
+    numbers, strings and arrays is one the garbage collector stops tracking
+    the first time it sees it; a ``Sample`` it would walk in every collection
+    of its generation. A minute at 500 Hz is 30,000 samples, and collecting
+    them as objects took about 4 ms inside a control tick (two ticks missed).
+    ``samples`` rebuilds the ``Sample`` objects when read.
+    """
 
     def __init__(self) -> None:
-        self.samples: list[Sample] = []
+        self._rows: list[tuple[Any, ...]] = []
+        self._samples: list[Sample] = []
 
     def append(self, sample: Sample) -> None:
         """Keep ``sample``."""
-        self.samples.append(sample)
+        self._rows.append(_as_row(sample))
+
+    @property
+    def samples(self) -> list[Sample]:
+        """Every sample so far, in order (rebuilt from the rows kept since the last read)."""
+        built = self._samples
+        if len(built) < len(self._rows):
+            built.extend(Sample(*row) for row in self._rows[len(built) :])
+        return built
 
     def __len__(self) -> int:
-        return len(self.samples)
+        return len(self._rows)
 
 
 class NullRecorder:
