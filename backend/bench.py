@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from backend.control.gc_watch import GcWatch
 from backend.control.loop import ControlLoop, LoopConfig, RealTimeClock, RunStats
 from backend.control.realtime import CpuWakeupLatency, raise_thread_priority
 from backend.control.sample import Sample
@@ -179,13 +180,15 @@ def _bench_loop(
     )
     raise_thread_priority()  # as the service's control thread runs
     steal0 = steal_time_s()
-    stats = loop.run(duration_s=seconds)
+    with GcWatch(warn_after_s=1.0 / rate_hz) as gc_watch:
+        stats = loop.run(duration_s=seconds)
     steal1 = steal_time_s()
     floor_ns += measure_floor_ns(floor_twin, 1000, substeps, paced_hz=rate_hz)
     hot_ns += measure_floor_ns(floor_twin, 2000, substeps)
     robot.disconnect()
     figures = _loop_figures(stats, rate_hz, timings, robot, floor_ns, legs[0])
     figures["floor_back_to_back_us"] = {"p50": float(np.percentile(np.asarray(hot_ns) / 1e3, 50))}
+    figures["garbage_collections"] = gc_watch.figures()
     figures["cpu_wakeup_latency_us"] = (
         latency.limit_us if latency is not None and latency.active else None
     )

@@ -25,6 +25,7 @@ from typing import Any, Literal, Protocol
 
 import numpy as np
 
+from backend.control.gc_watch import GcWatch
 from backend.control.loop import (
     Clock,
     ControlLoop,
@@ -215,11 +216,14 @@ class ControlService:
             clock=self.clock,
             on_tick=self._on_tick,
         )
+        #: The process's garbage collections while the service runs (they hold the GIL).
+        self.gc_watch = GcWatch(warn_after_s=self.loop.config.period_s)
 
     # --- life cycle ---------------------------------------------------------------
 
     def start(self) -> None:
         """Connect the robot, set up the default scene and start the loop thread."""
+        self.gc_watch.__enter__()
         self.robot.connect()
         self.robot.reset(self._task, self._goal)
         self._supervisor = threading.Thread(
@@ -242,6 +246,7 @@ class ControlService:
             self._finishing.put(None)
             self._supervisor.join(timeout_s)
         self.robot.disconnect()
+        self.gc_watch.__exit__()
 
     def add_tick_listener(self, listener: Callable[[Sample], None]) -> None:
         """Call ``listener(sample)`` on the control thread after every tick.
@@ -585,6 +590,7 @@ class ControlService:
             ),
             **stats.timing_figures(self.loop.config.period_s),
             "input_receipt_to_use_ms": percentiles(latency_ms, 50, 99, with_max=True),
+            "garbage_collections": self.gc_watch.figures(),
         }
 
     def snapshot(self) -> dict[str, Any]:

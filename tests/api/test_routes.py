@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import io
 import time
 import zipfile
@@ -179,3 +180,14 @@ def test_export_download_is_a_zip_of_csv_and_codebook(client: TestClient):
         trials = zf.read("trials.csv").decode().splitlines()
         assert trials[0].startswith("id,")
         assert len(trials) >= 2
+
+
+def test_loop_stats_explain_missed_ticks_and_collections(client: TestClient):
+    """The split of missed ticks and the garbage collections seen while the service runs."""
+    gc.collect(0)  # at least one collection since the service started
+    loop = client.get("/api/loop-stats").json()["loop"]
+    assert 0 <= loop["missed_ticks_waiting_since_reset"] <= loop["missed_ticks_since_reset"]
+    collections = loop["garbage_collections"]
+    assert set(collections) == {"gen0", "gen1", "gen2"}
+    assert collections["gen0"]["count"] >= 1
+    assert all(g["max_ms"] <= g["total_ms"] for g in collections.values())
