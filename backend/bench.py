@@ -21,7 +21,11 @@ import numpy.typing as npt
 
 from backend.control.gc_watch import GcWatch
 from backend.control.loop import ControlLoop, LoopConfig, RealTimeClock, RunStats
-from backend.control.realtime import CpuWakeupLatency, raise_thread_priority
+from backend.control.realtime import (
+    CpuWakeupLatency,
+    hold_cpu_wakeup_latency,
+    raise_thread_priority,
+)
 from backend.control.sample import Sample
 from backend.control.scripted_trial import run_scripted_trial
 from backend.inputs.scripted import DialPolicy, ParticipantProfile, ScriptedParticipant
@@ -33,9 +37,6 @@ from sim.tasks import START_TCP_POSITION, goal_position
 from sim.twin import Twin
 
 log = logging.getLogger(__name__)
-
-_ZERO3 = np.zeros(3)
-_ZERO3.flags.writeable = False
 
 
 class ProfiledTwinRobot(TwinRobot):
@@ -51,7 +52,7 @@ class ProfiledTwinRobot(TwinRobot):
         if twin.grasp_phase.running:
             return twin.step(v_ee_base, dt)
         ik = physics = 0
-        sent = _ZERO3
+        sent = np.zeros(3)
         for _ in range(round(dt / self.timestep_s)):
             t0 = time.perf_counter_ns()
             sent = twin.ik_step(v_ee_base)
@@ -128,9 +129,7 @@ def bench_loop(
     SCHED_FIFO and a CPU wake-up latency limit of ``cpu_wakeup_latency_us`` is
     held throughout, floors included (-1: no request).
     """
-    if cpu_wakeup_latency_us < 0:
-        return _bench_loop(seconds, rate_hz, seed, latency=None)
-    with CpuWakeupLatency(cpu_wakeup_latency_us) as latency:
+    with hold_cpu_wakeup_latency(cpu_wakeup_latency_us) as latency:
         return _bench_loop(seconds, rate_hz, seed, latency=latency)
 
 

@@ -23,6 +23,7 @@ from backend.api.schemas import (
     TrialStarted,
     TrialStop,
 )
+from backend.control.realtime import normal_priority
 from backend.control.service import ServiceError, TrialSpec
 from backend.runtime import Runtime
 from sim.tasks import EXPERIMENTAL_TASKS, TASK_NAMES, TRAINING_TASKS, goal_names
@@ -208,11 +209,12 @@ def export(rt: RuntimeDep) -> FileResponse:
     try:
         csv_dir = tmp / "csv"
         csv_dir.mkdir()
-        rt.export(csv_dir)
         archive = tmp / "soalab-export.zip"
-        with zipfile.ZipFile(archive, "w", zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
-            for path in sorted(csv_dir.iterdir()):
-                zf.write(path, path.name)
+        with normal_priority():  # bulk work: below the 3D view and the browser
+            rt.export(csv_dir)
+            with zipfile.ZipFile(archive, "w", zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
+                for path in sorted(csv_dir.iterdir()):
+                    zf.write(path, path.name)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -26,10 +26,12 @@ so):
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import struct
 import threading
+from collections.abc import Iterator
 from types import TracebackType
 
 log = logging.getLogger(__name__)
@@ -46,29 +48,40 @@ SERVICE_RT_PRIORITY = 1
 CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
 
 
-def raise_thread_priority() -> None:
-    """Run the calling thread under SCHED_FIFO, so a busy machine cannot make it miss ticks.
-
-    Needs root or CAP_SYS_NICE; without them the loop runs at normal priority and says so.
-    Linux's real-time throttling (95 % by default) keeps a runaway loop from locking the
-    machine.
-    """
+def _set_fifo(tid: int, priority: int, what: str, consequence: str) -> bool:
+    """Put thread ``tid`` (0: the caller) under SCHED_FIFO ``priority``; False if refused."""
     if not hasattr(os, "sched_setscheduler"):
-        log.info("no real-time scheduling on this OS; the control loop runs at normal priority")
-        return
+        log.info("no real-time scheduling on this OS; %s keep(s) its priority", what)
+        return False
     try:
-        os.sched_setscheduler(
-            threading.get_native_id(),
-            os.SCHED_FIFO,
-            os.sched_param(CONTROL_THREAD_RT_PRIORITY),
-        )
-        log.info("control thread runs under SCHED_FIFO priority %d", CONTROL_THREAD_RT_PRIORITY)
+        os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
     except OSError as exc:
         log.warning(
-            "could not give the control thread real-time priority (%s); it runs at normal "
-            "priority, so a busy machine may make it miss ticks (see README, 'Timing')",
+            "could not give %s real-time priority %d (%s); it keeps the priority it had, "
+            "so %s (see README, 'Timing')",
+            what,
+            priority,
             exc,
+            consequence,
         )
+        return False
+    log.info("%s run(s) under SCHED_FIFO priority %d", what, priority)
+    return True
+
+
+def raise_thread_priority() -> bool:
+    """Run the calling thread under SCHED_FIFO 50, so a busy machine cannot make it miss ticks.
+
+    Needs root or CAP_SYS_NICE; without them the loop runs as before and says so.
+    Linux's real-time throttling (95 % by default) keeps a runaway loop from locking the
+    machine. Returns whether the OS allowed it.
+    """
+    return _set_fifo(
+        threading.get_native_id(),
+        CONTROL_THREAD_RT_PRIORITY,
+        "the control thread",
+        "a busy machine may make it miss ticks",
+    )
 
 
 def raise_service_priority() -> bool:
@@ -76,22 +89,40 @@ def raise_service_priority() -> bool:
 
     Call it first thing in the service's main thread: threads inherit their
     creator's policy, so the web server's, the writer's and the supervisor's
-    threads all get it. Returns whether the OS allowed it.
+    threads all get it (threads that already exist, such as numpy's BLAS
+    pool, keep theirs). Bulk work that holds a core for seconds runs under
+    ``normal_priority``. Returns whether the OS allowed it.
     """
-    if not hasattr(os, "sched_setscheduler"):
-        return False
+    return _set_fifo(
+        0,
+        SERVICE_RT_PRIORITY,
+        "the service's threads",
+        "a busy machine may hold the control loop up through the threads it shares the GIL with",
+    )
+
+
+@contextlib.contextmanager
+def normal_priority() -> Iterator[None]:
+    """Run the calling thread under the normal scheduler inside the block, then restore it.
+
+    For bulk work on a service thread (an export that takes a core for a
+    minute): at real-time priority it would outrank the 3D view and the
+    browser, and count against the real-time budget that Linux's throttling
+    shares with the control thread.
+    """
+    if not hasattr(os, "sched_getscheduler"):
+        yield
+        return
+    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    if policy == os.SCHED_OTHER:
+        yield
+        return
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(SERVICE_RT_PRIORITY))
-    except OSError as exc:
-        log.warning(
-            "could not give the service real-time priority (%s); a busy machine may hold "
-            "the control loop up through the threads it shares the GIL with "
-            "(see README, 'Timing')",
-            exc,
-        )
-        return False
-    log.info("service threads run under SCHED_FIFO priority %d", SERVICE_RT_PRIORITY)
-    return True
+        yield
+    finally:
+        with contextlib.suppress(OSError):
+            os.sched_setscheduler(0, policy, param)
 
 
 def reset_to_normal_priority() -> None:
@@ -113,6 +144,15 @@ def reset_to_normal_priority() -> None:
                 os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
         except OSError:  # the thread has ended
             continue
+
+
+def hold_cpu_wakeup_latency(
+    limit_us: int,
+) -> contextlib.AbstractContextManager[CpuWakeupLatency | None]:
+    """``CpuWakeupLatency(limit_us)``, or no request at all when ``limit_us`` is -1."""
+    if limit_us < 0:
+        return contextlib.nullcontext()
+    return CpuWakeupLatency(limit_us)
 
 
 class CpuWakeupLatency:
@@ -137,6 +177,8 @@ class CpuWakeupLatency:
         return self._fd is not None
 
     def __enter__(self) -> CpuWakeupLatency:
+        if self._fd is not None:
+            raise RuntimeError("this CPU wake-up latency request is already held")
         try:
             fd = os.open(self.device, os.O_WRONLY)
         except OSError as exc:

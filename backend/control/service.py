@@ -33,7 +33,7 @@ from backend.control.loop import (
     RealTimeClock,
     RunStats,
 )
-from backend.control.realtime import CpuWakeupLatency, raise_thread_priority
+from backend.control.realtime import hold_cpu_wakeup_latency, raise_thread_priority
 from backend.control.sample import Sample
 from backend.inputs.hub import InputHub
 from backend.inputs.scripted import DialPolicy, ParticipantProfile, ScriptedParticipant
@@ -216,14 +216,13 @@ class ControlService:
             clock=self.clock,
             on_tick=self._on_tick,
         )
-        #: The process's garbage collections while the service runs (they hold the GIL).
+        #: The process's garbage collections while the loop runs (they hold the GIL).
         self.gc_watch = GcWatch(warn_after_s=self.loop.config.period_s)
 
     # --- life cycle ---------------------------------------------------------------
 
     def start(self) -> None:
         """Connect the robot, set up the default scene and start the loop thread."""
-        self.gc_watch.__enter__()
         self.robot.connect()
         self.robot.reset(self._task, self._goal)
         self._supervisor = threading.Thread(
@@ -246,7 +245,6 @@ class ControlService:
             self._finishing.put(None)
             self._supervisor.join(timeout_s)
         self.robot.disconnect()
-        self.gc_watch.__exit__()
 
     def add_tick_listener(self, listener: Callable[[Sample], None]) -> None:
         """Call ``listener(sample)`` on the control thread after every tick.
@@ -274,13 +272,8 @@ class ControlService:
 
     def _run_loop(self) -> None:
         raise_thread_priority()
-        latency = (
-            CpuWakeupLatency(self.cpu_wakeup_latency_us)
-            if self.cpu_wakeup_latency_us >= 0
-            else contextlib.nullcontext()
-        )
         try:
-            with latency:
+            with self.gc_watch, hold_cpu_wakeup_latency(self.cpu_wakeup_latency_us):
                 self.loop.run(before_tick=self._apply_intents, stats=self.run_stats)
         except BaseException as exc:  # the loop died: say so loudly, keep the data
             self._loop_error = exc
@@ -568,6 +561,7 @@ class ControlService:
             series.clear()
         self._missed_at_reset = stats.missed_ticks
         self._missed_waiting_at_reset = stats.missed_ticks_waiting
+        self.gc_watch.reset()
         self._ticks_at_reset = stats.ticks
         self.input_latency_s.clear()
 
@@ -578,16 +572,19 @@ class ControlService:
         """
         stats = self.run_stats
         latency_ms = np.array(list(self.input_latency_s)) * 1e3
+        # The loop counts a miss, then whether it was waiting: read in the other order, so
+        # that waiting never exceeds missed in what is shown.
+        waiting = stats.missed_ticks_waiting
+        missed = stats.missed_ticks
         return {
             "rate_hz_target": self.loop.config.rate_hz,
             "window_ticks": len(stats.tick_starts),
-            "ticks_total": self.run_stats.ticks,
-            "missed_ticks_total": self.run_stats.missed_ticks,
-            "ticks_since_reset": self.run_stats.ticks - self._ticks_at_reset,
-            "missed_ticks_since_reset": self.run_stats.missed_ticks - self._missed_at_reset,
-            "missed_ticks_waiting_since_reset": (
-                self.run_stats.missed_ticks_waiting - self._missed_waiting_at_reset
-            ),
+            "ticks_total": stats.ticks,
+            "missed_ticks_total": missed,
+            "missed_ticks_waiting_total": waiting,
+            "ticks_since_reset": stats.ticks - self._ticks_at_reset,
+            "missed_ticks_since_reset": missed - self._missed_at_reset,
+            "missed_ticks_waiting_since_reset": waiting - self._missed_waiting_at_reset,
             **stats.timing_figures(self.loop.config.period_s),
             "input_receipt_to_use_ms": percentiles(latency_ms, 50, 99, with_max=True),
             "garbage_collections": self.gc_watch.figures(),

@@ -50,6 +50,6 @@ def test_the_control_thread_outranks_the_service_which_outranks_the_view(server)
         )
     else:  # no CAP_SYS_NICE: all at normal priority, and the log says so
         assert {p[0] for p in policies} == {os.SCHED_OTHER}
-        assert "could not give the service real-time priority" in server.log()
+        assert "could not give the service's threads real-time priority" in server.log()
     view = _threads(view_pid)
     assert {t[1] for t in view.values()} == {os.SCHED_OTHER}, view
