@@ -238,12 +238,12 @@ class Twin:
 
     def tcp_position(self) -> FloatArray:
         """TCP position (m, base frame, (3,)); a copy."""
-        return self._s.data.site_xpos[self._s.site_id].copy()
+        return self._s.tcp_xpos.copy()
 
     def tcp_quaternion(self) -> FloatArray:
         """TCP orientation (w, x, y, z; base frame, (4,)); a new array."""
         quat = np.empty(4)
-        mujoco.mju_mat2Quat(quat, self._s.data.site_xmat[self._s.site_id])
+        mujoco.mju_mat2Quat(quat, self._s.tcp_xmat)
         return quat
 
     def read_all(
@@ -269,15 +269,15 @@ class Twin:
 
     def tcp_rotation(self) -> FloatArray:
         """TCP orientation as a rotation matrix (base frame, (3, 3), columns = TCP axes); a copy."""
-        return self._s.data.site_xmat[self._s.site_id].reshape(3, 3).copy()
+        return self._s.tcp_xmat.reshape(3, 3).copy()
 
     def joint_positions(self) -> FloatArray:
         """Arm joint angles q (rad, (7,)); a copy."""
-        return self._s.data.qpos[:7].copy()
+        return self._s.arm_qpos.copy()
 
     def joint_velocities(self) -> FloatArray:
         """Arm joint speeds dq (rad/s, (7,)); a copy."""
-        return self._s.data.qvel[:7].copy()
+        return self._s.arm_qvel.copy()
 
     def joint_targets(self) -> FloatArray:
         """Integrated arm joint targets q_ref the position actuators track (rad, (7,)); a copy."""
@@ -407,7 +407,7 @@ class Twin:
         """
         if self._grasp_phase is not GraspPhase.IDLE:
             return False
-        approach_axis = self._s.data.site_xmat[self._s.site_id][0::3]  # TCP x in base frame
+        approach_axis = self._s.tcp_xmat[0::3]  # TCP x in base frame
         self._grasp_target[:] = self.tcp_position() + tasks.APPROACH_DISTANCE_M * approach_axis
         self._enter(GraspPhase.APPROACH)
         return True
@@ -433,7 +433,7 @@ class Twin:
 
     def _servo(self, max_speed: float) -> float:
         """Set the grasp velocity towards ``_grasp_target``; returns the distance left (m)."""
-        err = self._grasp_target - self._s.data.site_xpos[self._s.site_id]
+        err = self._grasp_target - self._s.tcp_xpos
         dist = float(np.sqrt(err @ err))
         v = self._grasp_v
         np.multiply(err, self.grasp_config.position_gain_per_s, out=v)
@@ -459,7 +459,7 @@ class Twin:
             still = abs(d.qvel[s.finger_dof]) < cfg.finger_still_rad_s
             if (elapsed >= cfg.close_min_s and still) or elapsed >= cfg.close_timeout_s:
                 self._object_z_at_close = float(d.xpos[s.object_body][2])
-                self._tcp_z_at_close = float(d.site_xpos[s.site_id][2])
+                self._tcp_z_at_close = float(s.tcp_xpos[2])
                 self._grasp_target[2] += tasks.LIFT_HEIGHT_M
                 self._enter(GraspPhase.LIFT)
         elif phase is GraspPhase.LIFT:
@@ -478,7 +478,7 @@ class Twin:
         cfg = self.grasp_config
         s = self._s
         left, right = self.pad_forces()
-        tcp_rise = float(s.data.site_xpos[s.site_id][2]) - self._tcp_z_at_close
+        tcp_rise = float(s.tcp_xpos[2]) - self._tcp_z_at_close
         obj_rise = float(s.data.xpos[s.object_body][2]) - self._object_z_at_close
         held = min(left, right) >= cfg.min_pad_force_n
         rose = tcp_rise > 0.0 and obj_rise >= cfg.min_object_rise_fraction * tcp_rise

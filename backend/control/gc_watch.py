@@ -24,9 +24,10 @@ class GcWatch:
 
     def __init__(self, *, warn_after_s: float = 0.002) -> None:
         self.warn_after_s = warn_after_s
-        self.count = [0, 0, 0]
-        self.total_s = [0.0, 0.0, 0.0]
-        self.max_s = [0.0, 0.0, 0.0]
+        self.count: list[int] = []
+        self.total_s: list[float] = []
+        self.max_s: list[float] = []
+        self.reset()
         self._started = 0.0
 
     def _callback(self, phase: str, info: dict[str, Any]) -> None:
@@ -47,6 +48,12 @@ class GcWatch:
                 info.get("collected", 0),
             )
 
+    def reset(self) -> None:
+        """Count from now on (the counters start again at zero)."""
+        self.count = [0, 0, 0]
+        self.total_s = [0.0, 0.0, 0.0]
+        self.max_s = [0.0, 0.0, 0.0]
+
     def figures(self) -> dict[str, dict[str, float]]:
         """Per generation: collections, and their longest and total time (ms)."""
         return {
@@ -59,7 +66,8 @@ class GcWatch:
         }
 
     def __enter__(self) -> GcWatch:
-        gc.callbacks.append(self._callback)
+        if self._callback not in gc.callbacks:
+            gc.callbacks.append(self._callback)
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -181,9 +181,10 @@ class RunStats:
     ticks: int = 0
     missed_ticks: int = 0
     #: Of ``missed_ticks``, those lost while the loop's thread was not running: it was on
-    #: a CPU for less than half of the late interval, so the OS or the hypervisor held it
-    #: off (or, in a service, another thread held the GIL). The rest were lost to the
-    #: loop's own work (a long tick, a garbage collection).
+    #: a CPU for less than half of the time since its previous tick started, so the OS or
+    #: the hypervisor held it off, another thread held the GIL, or the thread itself
+    #: blocked (on a lock, say). The rest were lost to the loop's own work (a long tick,
+    #: a garbage collection).
     missed_ticks_waiting: int = 0
     #: Start time of each tick on the loop clock (s).
     tick_starts: MutableSequence[float] = field(default_factory=list)

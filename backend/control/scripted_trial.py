@@ -73,7 +73,8 @@ def run_scripted_trial(
     )
     stats = loop.run(duration_s=timeout_s, until=lambda s: s.grasp_phase in _FINISHED)
     final = robot.read_state()
-    duration = recorder.samples[-1].t - recorder.samples[0].t if recorder.samples else 0.0
+    starts = stats.tick_starts  # each sample's t is its tick's start
+    duration = starts[-1] - starts[0] if starts else 0.0
     return TrialResult(
         task=task,
         goal=goal,

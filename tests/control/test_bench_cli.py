@@ -27,7 +27,7 @@ def test_bench_loop_prints_every_figure_it_promises():
     out, figures = _bench("loop", "--seconds", "1")
     assert "running the 500 Hz real-time loop" in out
     assert figures["rate_hz_target"] == 500.0
-    assert figures["ticks"] + figures["missed_ticks"] >= 495  # every deadline of 1 s at 500 Hz
+    assert figures["ticks"] + figures["missed_ticks"] == 500  # each deadline of 1 s, once
     assert figures["missed_ticks"] == figures["missed_ticks_busy"] + figures["missed_ticks_waiting"]
     assert set(figures["period_jitter_ms"]) == {"p50", "p99", "max"}
     compute = figures["tick_compute_us"]

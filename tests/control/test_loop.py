@@ -222,7 +222,8 @@ def test_a_user_follows_every_new_input_and_the_speed_limit_in_force(twin_robot)
     t = 0.0
     for inp, v_max in [(forward, 0.1), (forward, 0.1), (left, 0.1), (left, 0.05), (forward, 0.05)]:
         box.put(inp)
-        loop.config = replace(loop.config, v_max=v_max)
+        if v_max != loop.config.v_max:  # the same settings object otherwise: the cache may hit
+            loop.config = replace(loop.config, v_max=v_max)
         sample = loop.tick(t)
         expected = joystick_to_velocity(inp, v_max=v_max)
         assert np.allclose(sample.a_user, expected), (inp, v_max)

@@ -14,7 +14,11 @@ import time
 import pytest
 
 from backend.control.loop import ControlLoop, RealTimeClock
-from backend.control.realtime import CPU_LATENCY_DEVICE, CpuWakeupLatency
+from backend.control.realtime import (
+    CPU_LATENCY_DEVICE,
+    CpuWakeupLatency,
+    hold_cpu_wakeup_latency,
+)
 from backend.inputs.state import LatestInput
 from backend.storage.recorder import MemoryRecorder
 from sim.tasks import goal_position
@@ -51,16 +55,27 @@ def test_the_kernel_holds_the_request_only_while_it_is_open():
         pytest.skip(f"{CPU_LATENCY_DEVICE} is not writable here (needs root)")
     with CpuWakeupLatency(7) as request:
         assert request.active
+        fd = request._fd
+        assert fd is not None
         assert _current_limit_us() <= 7
-    # The process's own requests are gone (another process may hold a tighter one).
-    assert _current_limit_us() != 7 or _holders_elsewhere()
+    with pytest.raises(OSError):
+        os.fstat(fd)  # the request's file is closed, which is what releases it
+    if not _holders():  # nobody else (no other process, no service in this one) holds one
+        assert _current_limit_us() > 7
 
 
-def _holders_elsewhere() -> bool:
-    """Whether another process has the latency device open (its request stays)."""
+def test_a_request_is_held_once_and_minus_one_makes_none():
+    with hold_cpu_wakeup_latency(-1) as none:
+        assert none is None
+    request = CpuWakeupLatency(0, device=os.devnull)
+    with request, pytest.raises(RuntimeError, match="already held"):
+        request.__enter__()
+    assert not request.active
+
+
+def _holders() -> bool:
+    """Whether any process has the latency device open (its request stays)."""
     for fd_dir in glob.glob("/proc/[0-9]*/fd"):
-        if fd_dir == f"/proc/{os.getpid()}/fd":
-            continue
         with contextlib.suppress(OSError):
             for fd in os.listdir(fd_dir):
                 with contextlib.suppress(OSError):
@@ -79,6 +94,10 @@ seen = {}
 t = threading.Thread(target=lambda: seen.update(policy=os.sched_getscheduler(0),
                                                prio=os.sched_getparam(0).sched_priority))
 t.start(); t.join()
+from backend.control.realtime import normal_priority
+with normal_priority():
+    inside = os.sched_getscheduler(0)
+restored = os.sched_getscheduler(0)
 pid = os.fork()
 if pid == 0:  # a child that started a thread of its own before resetting
     ev = threading.Event()
@@ -88,15 +107,17 @@ if pid == 0:  # a child that started a thread of its own before resetting
     ev.set(); helper.join()
     os._exit(0 if ok else 3)
 _, status = os.waitpid(pid, 0)
-print(ok, seen["policy"] == os.SCHED_FIFO, seen["prio"], os.waitstatus_to_exitcode(status))
+print(ok, seen["policy"] == os.SCHED_FIFO, seen["prio"], os.waitstatus_to_exitcode(status),
+      inside == os.SCHED_OTHER, restored == (os.SCHED_FIFO if ok else os.SCHED_OTHER))
 """
     out = subprocess.run(
         [sys.executable, "-c", script], capture_output=True, text=True, check=True, timeout=60
     )
-    ok, fifo, prio, child = out.stdout.split()
+    ok, fifo, prio, child, normal_inside, restored = out.stdout.split()
+    assert (normal_inside, restored) == ("True", "True")  # bulk work runs normally, then back
     if ok == "False":  # no CAP_SYS_NICE: the service runs at normal priority
         assert fifo == "False"
-        assert "could not give the service real-time priority" in out.stderr
+        assert "could not give the service's threads real-time priority" in out.stderr
     else:
         assert (fifo, prio) == ("True", "1")
     assert child == "0"
@@ -123,14 +144,15 @@ class _StallingClock(RealTimeClock):
 @pytest.mark.parametrize("how", ["sleep", "spin"])
 def test_a_missed_tick_says_whether_its_thread_was_waiting_or_busy(twin_robot, how):
     twin_robot.reset("cylinder", "near")
-    clock = _StallingClock(0.002, at=20, stall_s=0.0065, how=how)
+    # 20 ms: a busy stall is judged waiting only if the OS takes the CPU for about as long.
+    clock = _StallingClock(0.002, at=20, stall_s=0.02, how=how)
     loop = ControlLoop(
         twin_robot, LatestInput(), MemoryRecorder(), goal_position("cylinder", "near"), clock=clock
     )
     stats = loop.run(duration_s=0.1)
-    assert stats.missed_ticks >= 3
+    assert stats.missed_ticks >= 9
     assert stats.missed_ticks == stats.missed_ticks_busy + stats.missed_ticks_waiting
     if how == "sleep":
-        assert stats.missed_ticks_waiting >= 3
+        assert stats.missed_ticks_waiting >= 9
     else:
-        assert stats.missed_ticks_busy >= 3
+        assert stats.missed_ticks_busy >= 9
