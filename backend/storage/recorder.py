@@ -35,7 +35,9 @@ class MemoryRecorder:
     the first time it sees it; a ``Sample`` it would walk in every collection
     of its generation. A minute at 500 Hz is 30,000 samples, and collecting
     them as objects took about 4 ms inside a control tick (two ticks missed).
-    ``samples`` rebuilds the ``Sample`` objects when read.
+    ``samples`` rebuilds the ``Sample`` objects when read: new objects equal to
+    those appended (sharing their arrays), in a list the recorder keeps, so
+    read it, do not change it. One thread appends and reads.
     """
 
     def __init__(self) -> None:
