@@ -14,8 +14,9 @@ so):
   At priority 1 these threads still yield to the control thread, but no
   ordinary process can park them. With the panel and the 3D view open in
   Chromium on two cores, this took missed ticks from about 1.4 % to 0.1 %
-  (README, "Timing"). ``reset_to_normal_priority`` undoes it in a child
-  process (the 3D view), which would otherwise inherit it.
+  (README, "Timing"). The 3D view's process inherits it too: its frames then
+  wait for no ordinary process either (frame p95 7.9 -> 2.3 ms under the
+  browser's load), and it still yields to the control thread.
 - ``CpuWakeupLatency``: a PM QoS request (``/dev/cpu_dma_latency``) that keeps
   idle cores out of sleep states slower to leave than the limit. At 0 µs an
   idle core polls instead of halting. On a virtual machine a halted vCPU is
@@ -123,27 +124,6 @@ def normal_priority() -> Iterator[None]:
     finally:
         with contextlib.suppress(OSError):
             os.sched_setscheduler(0, policy, param)
-
-
-def reset_to_normal_priority() -> None:
-    """Put every thread of the calling process back under the normal scheduler.
-
-    For a child of the service (the 3D view), which inherits the service's
-    priority, and whose imports may already have started threads (numpy's BLAS
-    pool) by the time it runs this.
-    """
-    if not hasattr(os, "sched_getscheduler"):
-        return
-    try:
-        tids = [int(t) for t in os.listdir("/proc/self/task")]
-    except OSError:
-        tids = [0]
-    for tid in tids:
-        try:
-            if os.sched_getscheduler(tid) != os.SCHED_OTHER:
-                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
-        except OSError:  # the thread has ended
-            continue
 
 
 def hold_cpu_wakeup_latency(

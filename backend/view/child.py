@@ -26,7 +26,6 @@ from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from typing import Any
 
-from backend.control.realtime import reset_to_normal_priority
 from backend.view.channel import ChannelFrame, FrameChannel
 from backend.view.displays import ExperimenterDisplay, ParticipantDisplay
 from backend.view.frame import ViewFrame
@@ -55,7 +54,9 @@ class ViewConfig:
     fast_poses: bool = True
     poll_s: float = 0.2
     #: Added to the process's niceness: on a machine short of cores, the scheduler then
-    #: favours the control loop's process over the view's (0: leave it).
+    #: favours the control loop's process over the view's (0: leave it). It applies only
+    #: under the normal scheduler; a view started by a real-time service inherits the
+    #: service's SCHED_FIFO 1, below the control thread (backend/control/realtime.py).
     nice: int = 5
 
 
@@ -215,7 +216,6 @@ def run_view_process(conn: Connection, cfg: ViewConfig) -> None:
     """The view process's main: serve both displays from the channel (see the module doc)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     logging.basicConfig(level=cfg.log_level, format=_LOG_FORMAT, stream=sys.stderr, force=True)
-    reset_to_normal_priority()  # the service's real-time priority is for its own threads
     if cfg.nice:
         try:
             os.nice(cfg.nice)

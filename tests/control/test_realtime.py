@@ -84,43 +84,32 @@ def _holders() -> bool:
     return False
 
 
-def test_service_priority_is_inherited_by_later_threads_and_undone_in_a_child():
+def test_service_priority_is_inherited_by_later_threads_and_left_for_bulk_work():
     """Run in a fresh interpreter: the test process itself must keep its priority."""
     script = """
 import os, threading
-from backend.control.realtime import raise_service_priority, reset_to_normal_priority
+from backend.control.realtime import normal_priority, raise_service_priority
 ok = raise_service_priority()
 seen = {}
 t = threading.Thread(target=lambda: seen.update(policy=os.sched_getscheduler(0),
                                                prio=os.sched_getparam(0).sched_priority))
 t.start(); t.join()
-from backend.control.realtime import normal_priority
 with normal_priority():
     inside = os.sched_getscheduler(0)
 restored = os.sched_getscheduler(0)
-pid = os.fork()
-if pid == 0:  # a child that started a thread of its own before resetting
-    ev = threading.Event()
-    helper = threading.Thread(target=ev.wait); helper.start()
-    reset_to_normal_priority()
-    ok = {os.sched_getscheduler(int(t)) for t in os.listdir("/proc/self/task")} == {0}
-    ev.set(); helper.join()
-    os._exit(0 if ok else 3)
-_, status = os.waitpid(pid, 0)
-print(ok, seen["policy"] == os.SCHED_FIFO, seen["prio"], os.waitstatus_to_exitcode(status),
+print(ok, seen["policy"] == os.SCHED_FIFO, seen["prio"],
       inside == os.SCHED_OTHER, restored == (os.SCHED_FIFO if ok else os.SCHED_OTHER))
 """
     out = subprocess.run(
         [sys.executable, "-c", script], capture_output=True, text=True, check=True, timeout=60
     )
-    ok, fifo, prio, child, normal_inside, restored = out.stdout.split()
+    ok, fifo, prio, normal_inside, restored = out.stdout.split()
     assert (normal_inside, restored) == ("True", "True")  # bulk work runs normally, then back
     if ok == "False":  # no CAP_SYS_NICE: the service runs at normal priority
         assert fifo == "False"
         assert "could not give the service's threads real-time priority" in out.stderr
     else:
         assert (fifo, prio) == ("True", "1")
-    assert child == "0"
 
 
 class _StallingClock(RealTimeClock):

@@ -1,4 +1,4 @@
-"""A served process's scheduling: the control thread first, the service next, the 3D view last."""
+"""A served process's scheduling: the control thread first, then the service and its 3D view."""
 
 from __future__ import annotations
 
@@ -33,7 +33,7 @@ def _threads_before_serving() -> int:
     return int(out.stdout)
 
 
-def test_the_control_thread_outranks_the_service_which_outranks_the_view(server):
+def test_the_control_thread_outranks_the_service_and_its_view(server):
     with server.api() as api:
         view_pid = api.get("/api/loop-stats").json()["view"]["pid"]
     threads = _threads(server.proc.pid)
@@ -51,5 +51,9 @@ def test_the_control_thread_outranks_the_service_which_outranks_the_view(server)
     else:  # no CAP_SYS_NICE: all at normal priority, and the log says so
         assert {p[0] for p in policies} == {os.SCHED_OTHER}
         assert "could not give the service's threads real-time priority" in server.log()
-    view = _threads(view_pid)
-    assert {t[1] for t in view.values()} == {os.SCHED_OTHER}, view
+    # The 3D view ranks with the service: its frames wait for no ordinary process.
+    view = {t[1:] for t in _threads(view_pid).values()}
+    if _real_time_allowed():
+        assert view == {(os.SCHED_FIFO, SERVICE_RT_PRIORITY)}, view
+    else:
+        assert {p[0] for p in view} == {os.SCHED_OTHER}
