@@ -409,11 +409,11 @@ class ControlLoop:
 
         A tick that cannot start before its successor's deadline is missed: the
         loop skips to the next deadline rather than bursting to catch up, and
-        counts it in ``RunStats.missed_ticks`` (and, when its thread was mostly
-        off the CPU over the late interval, in ``missed_ticks_waiting``).
-        ``before_tick(t)`` runs on the loop's thread before each tick (the place
-        to apply requests from other threads). The arm is stopped on return, whatever the reason (an
-        exception included).
+        counts it in ``RunStats.missed_ticks`` (and, when its thread ran for less
+        than half of the time since its previous tick started, in
+        ``missed_ticks_waiting``). ``before_tick(t)`` runs on the loop's thread
+        before each tick (the place to apply requests from other threads). The
+        arm is stopped on return, whatever the reason (an exception included).
         """
         stats = stats or RunStats()
         period = self.config.period_s
@@ -426,8 +426,8 @@ class ControlLoop:
         # Deadlines inside the run: index i < n_window (every one is ticked or missed).
         n_window = math.inf if duration_s is None else math.ceil((duration_s - 1e-12) / period)
         self._stop.clear()
-        # Wall and thread CPU time at the last tick start: a late interval in which the
-        # thread ran for less than half the time was spent waiting, not computing.
+        # Wall and thread CPU time at the last tick start: when a tick is late and the
+        # thread ran for less than half the time since then, it was waiting, not computing.
         wall_prev, cpu_prev = time.perf_counter(), time.thread_time()
         try:
             while not self._stop.is_set():
