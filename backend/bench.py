@@ -156,7 +156,7 @@ def _bench_loop(
     loop: ControlLoop
 
     def on_tick(s: Sample) -> None:
-        participant.perceive(s.t, s.p_tcp)
+        participant.perceive(s.t, s.p_tcp, s.grasp_phase)
         tm = loop.timing
         timings["read"].append(tm.read_ns)
         timings["decide"].append(tm.decide_ns)

@@ -69,7 +69,7 @@ def run_scripted_trial(
         p_goal,
         config=config,
         clock=clock or SimulatedClock(),
-        on_tick=lambda s: participant.perceive(s.t, s.p_tcp),
+        on_tick=lambda s: participant.perceive(s.t, s.p_tcp, s.grasp_phase),
     )
     stats = loop.run(duration_s=timeout_s, until=lambda s: s.grasp_phase in _FINISHED)
     final = robot.read_state()

@@ -432,7 +432,7 @@ class ControlService:
             goal_position(spec.task, spec.goal), seed=trial_id, profile=profile, start_t=now
         )
         participant.perceive(now, self.robot.read_state().p_tcp)
-        self._scripted_sees = lambda s: participant.perceive(s.t, s.p_tcp)
+        self._scripted_sees = lambda s: participant.perceive(s.t, s.p_tcp, s.grasp_phase)
         self.add_tick_listener(self._scripted_sees)
         self._gate.source = participant
 

@@ -67,6 +67,10 @@ class ParticipantProfile:
     grasp_distance_m: float = 0.006
     #: How long the grasp button is held (s).
     press_duration_s: float = 0.2
+    #: When the arm has not begun its grasp this long after a press (s), press again: a
+    #: press can be lost (a loop held off for longer than the press, at a high rehearsal
+    #: speed), and a person would not wait forever.
+    retry_after_s: float = 1.0
     v_max: float = 0.1
     deadzone: float = DEFAULT_DEADZONE
     dial: DialPolicy = field(default_factory=DialPolicy)
@@ -75,8 +79,10 @@ class ParticipantProfile:
 class ScriptedParticipant:
     """An ``InputSource`` that seeks ``p_goal`` (m, base frame) from what it perceives.
 
-    Feed it what it sees with ``perceive(t, p_tcp_base)`` after every control
-    tick; the loop samples it with ``read(now)``. ``silent_after_s`` makes the
+    Feed it what it sees with ``perceive(t, p_tcp_base, grasp_phase)`` after every
+    control tick; the loop samples it with ``read(now)``. Seeing the arm begin its
+    grasp (a ``grasp_phase`` other than ``"idle"``) is how it knows its press
+    arrived; without it it presses again after ``retry_after_s``. ``silent_after_s`` makes the
     device stop reporting at that time (a cable pulled): ``read`` then keeps
     returning the last input with its old time stamp, which the loop must treat
     as stale. ``start_t`` (s) is the loop time it starts at (0 for a loop of its own).
@@ -104,17 +110,27 @@ class ScriptedParticipant:
         self._next_speed_change = start_t + self.profile.speed_period_s
         self._alpha = self.profile.dial.initial_alpha
         self._pressed_at: float | None = None
+        #: When it first saw the arm in its grasp action (loop time, s), if it has.
+        self._grasp_seen_t: float | None = None
         self.alpha_changes = 0
+        #: Presses after the first (each one after a press the arm did not act on).
+        self.grasp_retries = 0
 
     @property
     def pressed_grasp(self) -> bool:
         """Whether the participant has pressed the grasp button yet."""
         return self._pressed_at is not None
 
-    def perceive(self, t: float, p_tcp_base: npt.ArrayLike) -> None:
-        """Let the participant see the TCP at ``p_tcp_base`` (m) at loop time ``t`` (s)."""
+    def perceive(self, t: float, p_tcp_base: npt.ArrayLike, grasp_phase: str | None = None) -> None:
+        """Let the participant see the TCP at ``p_tcp_base`` (m) at loop time ``t`` (s).
+
+        ``grasp_phase`` is the arm's grasp phase (``Sample.grasp_phase``); None when
+        the caller does not report it.
+        """
         if self._seen_t and t <= self._seen_t[-1]:
             return
+        if grasp_phase is not None and grasp_phase != "idle" and self._grasp_seen_t is None:
+            self._grasp_seen_t = t
         self._seen_t.append(t)
         # Samples hand over their own copy of the position; anything else is copied here.
         if isinstance(p_tcp_base, np.ndarray) and p_tcp_base.dtype == np.float64:
@@ -161,6 +177,9 @@ class ScriptedParticipant:
 
         axes = (0.0, 0.0, 0.0)
         p = self._perceived(t)
+        if self._pressed_at is not None and self._press_lost(t):
+            self._pressed_at = None  # nothing happened: look again, and press again
+            self.grasp_retries += 1
         pressing = self._pressed_at is not None and t - self._pressed_at < prof.press_duration_s
         if p is not None and self._pressed_at is None:
             to_goal = self.p_goal - p
@@ -179,6 +198,14 @@ class ScriptedParticipant:
         return InputState(
             x=axes[0], y=axes[1], twist=axes[2], grasp=pressing, alpha=self._alpha, t_read=t
         )
+
+    def _press_lost(self, t: float) -> bool:
+        """Has the arm, as perceived at ``t``, failed to begin its grasp after the press?"""
+        assert self._pressed_at is not None
+        if t - self._pressed_at < self.profile.retry_after_s:
+            return False
+        seen = self._grasp_seen_t
+        return seen is None or seen > t - self.profile.reaction_delay_s
 
     def _turn_dial(self, dt: float) -> None:
         dial = self.profile.dial
