@@ -54,3 +54,5 @@ class Sample:  # not frozen: a frozen init costs 4x, at 500 Hz
     goal_limited: bool
     #: The emergency stop was engaged: zero command.
     estop: bool = False
+    #: The trial was armed but had not started: the dial is live, the arm holds still.
+    before_start: bool = False

@@ -84,6 +84,7 @@ def _base_trial_columns(m: int, seed: int) -> dict[str, np.ndarray]:
         cols[f"dq{j}"] = 0.2 * j * np.cos(t * 0.2 * j) + 1e-3 * rng.standard_normal(m)
     cols["gripper_opening"] = 0.085 - 1e-6 * k
     cols["grasp_phase"] = _PHASES[(k // 2500) % len(_PHASES)]
+    cols["before_start"] = np.zeros(m, dtype=bool)
     for c in ("stale_input", "speed_limited", "workspace_limited", "goal_limited", "estop"):
         cols[c] = rng.uniform(size=m) < 0.05
     return cols

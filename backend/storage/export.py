@@ -217,6 +217,15 @@ def _sample_codebook() -> list[CodebookEntry]:
             "the goal rule (slow down, stop at the goal) changed the command",
         ),
         _e(f, "estop", "boolean", "", "the emergency stop was engaged: zero command"),
+        _e(
+            f,
+            "before_start",
+            "boolean",
+            "",
+            "the tick came after the trial was armed and before it started (tick < 0): the "
+            "dial was live and recorded, the arm held still; the trial's metrics leave "
+            "these ticks out",
+        ),
     ]
     return out
 

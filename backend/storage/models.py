@@ -42,6 +42,7 @@ from sqlalchemy import (
     Text,
     TypeDecorator,
     UniqueConstraint,
+    false,
 )
 from sqlalchemy.dialects import postgresql
 from sqlalchemy.engine import Dialect
@@ -248,6 +249,11 @@ class SampleRow(Base):
     workspace_limited: Mapped[bool] = _b()
     goal_limited: Mapped[bool] = _b()
     estop: Mapped[bool] = _b()
+    #: The tick came after the trial was armed and before it started (the dial is live, the
+    #: arm holds still); such ticks are numbered -n..-1, the trial proper from 0.
+    before_start: Mapped[bool] = mapped_column(
+        Boolean, nullable=False, default=False, server_default=false()
+    )
 
 
 class Event(Base):

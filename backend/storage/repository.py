@@ -6,7 +6,10 @@ Every method commits before it returns. ``Repository`` returns detached
 Metrics (``finish_trial``, ``compute_metrics``) are computed from the trial's
 *committed* samples: when the samples come through a ``SampleWriter``, call
 ``writer.flush()`` first. They are a streaming pass over the samples in tick
-order (``chunk_rows`` at a time), so memory does not grow with the trial:
+order (``chunk_rows`` at a time), so memory does not grow with the trial.
+They cover the trial proper: samples marked ``before_start`` (the dial turned
+after the trial was armed, before it started) are left out.
+
 
 - ``samples_count``: number of samples.
 - ``duration_s``: loop time from the first to the last sample (s).
@@ -30,7 +33,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from sqlalchemy import Engine, insert, select, update
+from sqlalchemy import Engine, false, insert, select, update
 from sqlalchemy.orm import Session
 
 from backend.storage.models import ALPHA_MODES, TRIAL_STATUSES, Event, SampleRow, Trial
@@ -234,7 +237,7 @@ class Repository:
         s = SampleRow
         stmt = (
             select(s.t, s.alpha, s.theta_d, s.p_tcp_x, s.p_tcp_y, s.p_tcp_z)
-            .where(s.trial_id == trial_id)
+            .where(s.trial_id == trial_id, s.before_start == false())
             .order_by(s.tick)
         )
         count = 0

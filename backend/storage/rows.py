@@ -29,6 +29,7 @@ _FLOAT_COLUMNS = frozenset(
         "workspace_limited",
         "goal_limited",
         "estop",
+        "before_start",
     )
 )
 
@@ -81,6 +82,7 @@ def sample_row(trial_id: int, s: Sample) -> tuple[Any, ...]:
         bool(s.workspace_limited),
         bool(s.goal_limited),
         bool(s.estop),
+        bool(s.before_start),
     )
     if len(row) != _N_COLUMNS:
         raise ValueError(
