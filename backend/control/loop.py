@@ -267,6 +267,9 @@ class ControlLoop:
         self._stop = threading.Event()
         #: While True (the emergency stop), every tick commands zero and no grasp starts.
         self.halted = False
+        #: While True (a trial armed, not started), the arm holds still and no grasp starts,
+        #: but the dial sets alpha; samples are marked ``before_start``.
+        self.before_start = False
 
     @property
     def p_goal(self) -> FloatArray:
@@ -334,7 +337,8 @@ class ControlLoop:
         a_robot = robot_command3(p_tcp, p_goal, cfg.v_max, cfg.slow_radius, cfg.goal_tol)
         grasping = state.grasp_phase.running
         halted = self.halted
-        if stale or grasping or halted or invalid_state:
+        holding = self.before_start
+        if stale or grasping or halted or invalid_state or holding:
             a_out = _ZERO_VEC
             goal_limited = speed_limited = workspace_limited = False
         else:
@@ -345,7 +349,8 @@ class ControlLoop:
                 a_out, p_tcp, cfg.workspace, cfg.period_s
             )
         grasp_down = inp is not None and not stale and not halted and inp.grasp
-        press = grasp_down and not self._grasp_was_down
+        # A button held down across the start does not start a grasp: only a new press.
+        press = grasp_down and not self._grasp_was_down and not holding
         self._grasp_was_down = grasp_down
         a_out_arr = np.array(a_out)
         t2 = time.perf_counter_ns()
@@ -384,6 +389,7 @@ class ControlLoop:
             workspace_limited=workspace_limited,
             goal_limited=goal_limited,
             estop=halted,
+            before_start=holding,
         )
         self.recorder.append(sample)
         self.latest = sample

@@ -2,9 +2,23 @@
 
 The loop ticks for as long as the service runs, so the 3D view stays live and
 the arm is held; between trials its input is gated off (the arm holds still
-and nothing is recorded). Requests from other threads (the API, the view)
-never touch the robot directly: they are queued as intents and applied by the
-control thread at the start of its next tick. Storage work (creating and
+and nothing is recorded).
+
+A trial is *armed* before it starts (``arm``; ``start_trial`` arms it itself
+when nobody did): its scene is set up, its dial starts at the trial's initial
+alpha, and from then on the dial is live (it sets the loop's alpha, which the
+participant's display shows) while the arm holds still. The armed ticks are
+kept (the newest ``PRE_START_MAX_S`` seconds of them) with the dial's
+``alpha_change`` events, and stored with the trial when it starts: the samples
+marked ``before_start`` and numbered -n..-1, the events with
+``"before_start": true`` in their detail. An absolute dial (a throttle) cannot
+be reset from here: a dial trial does not start until it reads within
+``DIAL_START_TOLERANCE`` of the initial alpha, unless the experimenter
+overrides that (recorded in the trial's ``trial_start`` event).
+
+Requests from other threads (the API, the view) never touch the robot
+directly: they are queued as intents and applied by the control thread at the
+start of its next tick. Storage work (creating and
 closing trial rows) happens on the caller's thread or on a supervisor thread,
 never on the control thread, which only enqueues samples and events.
 """
@@ -50,10 +64,20 @@ AlphaMode = Literal["fixed", "dial"]
 #: (the blend a_out of a_user and a_robot, and their angle theta_d).
 BLINDED_LIVE_FIELDS = ("alpha", "a_user", "a_robot", "a_out", "theta_d_rad")
 TrialStatus = Literal["ok", "aborted", "interrupted"]
+#: How close an absolute dial must be to the trial's initial alpha for the trial to start.
+DIAL_START_TOLERANCE = 0.025
+#: How much of the armed time before a start is kept as ``before_start`` samples (s).
+PRE_START_MAX_S = 60.0
+#: At most this many ``alpha_change`` events are kept from the armed time before a start.
+PRE_START_MAX_EVENTS = 10_000
 
 
 class ServiceError(RuntimeError):
     """A request the service cannot carry out now; the message says why and what to do."""
+
+
+class DialNotAtStartError(ServiceError):
+    """An absolute dial is not at the trial's initial alpha; bring it there, or override."""
 
 
 class TrialStore(Protocol):
@@ -144,6 +168,19 @@ class _SwitchRecorder:
 
 
 @dataclass
+class _ArmedTrial:
+    """A trial set up and waiting for its start: its dial is live and recorded."""
+
+    spec: TrialSpec
+    #: Who armed it (the study's session id; None for the panel's own trials).
+    owner: int | None
+    armed_t: float
+    samples: deque[Sample]
+    #: The dial's changes so far: (loop time in s, detail).
+    alpha_changes: list[tuple[float, dict[str, Any]]]
+
+
+@dataclass
 class _RunningTrial:
     trial_id: int
     spec: TrialSpec
@@ -191,6 +228,7 @@ class ControlService:
             queue.SimpleQueue()
         )
         self._trial: _RunningTrial | None = None
+        self._armed: _ArmedTrial | None = None
         self._task, self._goal = "cylinder", "far"
         self._prev: Sample | None = None
         self._tick_times: list[float] = []
@@ -315,16 +353,72 @@ class ControlService:
         """
         self._trial_end_listeners = [*self._trial_end_listeners, listener]
 
+    @property
+    def armed_spec(self) -> TrialSpec | None:
+        """The armed trial's request, if a trial is armed."""
+        armed = self._armed
+        return None if armed is None else armed.spec
+
+    def arm(self, spec: TrialSpec, *, owner: int | None = None, timeout_s: float = 5.0) -> None:
+        """Set up ``spec``'s trial to start: its scene, its dial at its initial alpha, live.
+
+        ``owner`` (the study's session id) is who may ``disarm`` it. Arming the
+        trial already armed does nothing; arming another replaces it.
+        """
+
+        def arm_now() -> None:
+            if self._trial is not None:
+                raise ServiceError(f"trial {self._trial.trial_id} is running; it cannot be armed")
+            armed = self._armed
+            if armed is not None and armed.spec == spec:
+                armed.owner = owner
+                return
+            self._arm_now(spec, owner)
+
+        self.submit(arm_now).result(timeout_s)
+
+    def disarm(self, *, owner: int | None = None, timeout_s: float = 5.0) -> None:
+        """Forget the armed trial (its pre-start record too), if ``owner`` armed it."""
+
+        def disarm_now() -> None:
+            armed = self._armed
+            if armed is not None and armed.owner == owner and self._trial is None:
+                self._disarm_now()
+
+        self.submit(disarm_now).result(timeout_s)
+
+    def dial_start_problem(self, spec: TrialSpec) -> str | None:
+        """Why ``spec``'s trial cannot start because of the dial, or None when it can.
+
+        Only an absolute dial can be off: it must read within
+        ``DIAL_START_TOLERANCE`` of the trial's initial alpha.
+        """
+        if spec.alpha_mode != "dial" or self.rehearsal:
+            return None
+        dial = self.hub.dial_status()
+        if not dial.absolute or dial.reading is None:
+            return None
+        if abs(dial.reading - spec.alpha) <= DIAL_START_TOLERANCE + 1e-9:
+            return None
+        return (
+            f"set the dial to {spec.alpha:.0%}: it reads {dial.reading:.0%} (the trial starts "
+            f"when it is within {DIAL_START_TOLERANCE:.1%}, or override it as a deviation)"
+        )
+
     def start_trial(
         self,
         spec: TrialSpec,
         timeout_s: float = 5.0,
         *,
         study: Mapping[str, Any] | None = None,
+        override_dial: bool = False,
     ) -> int:
         """Create the trial's row, reset the scene for it and start recording; returns its id.
 
         ``study``: the plan's coordinates stored with the trial (session, step ...).
+        A dial trial whose absolute dial is not at the initial alpha is refused
+        (``DialNotAtStartError``) unless ``override_dial``; the ``trial_start``
+        event says where the dial was and whether it was overridden.
         """
         if self._trial is not None:
             raise ServiceError(
@@ -332,6 +426,10 @@ class ControlService:
             )
         if self.loop.halted:
             raise ServiceError("the emergency stop is engaged; release it first")
+        dial_problem = self.dial_start_problem(spec)
+        if dial_problem is not None and not override_dial:
+            raise DialNotAtStartError(dial_problem)
+        dial = self.hub.dial_status()
         trial_id = self.store.create_trial(
             spec,
             robot=self.robot.name,
@@ -343,13 +441,23 @@ class ControlService:
         def begin() -> int:
             if self._trial is not None:
                 raise ServiceError(f"trial {self._trial.trial_id} is still running")
-            self._setup_scene(spec.task, spec.goal)
-            fixed = spec.alpha if spec.alpha_mode == "fixed" else None
-            self.loop.set_alpha_mode(fixed, spec.alpha)
-            self.alpha_shown, self.blind = spec.show_alpha, spec.blind
+            armed = self._armed
+            if armed is None or armed.spec != spec:
+                armed = self._arm_now(spec, None)
             if self.rehearsal:
                 self._drive_scripted(trial_id, spec)
-            self._recorder.target = self.store.recorder_for(trial_id)
+            recorder = self.store.recorder_for(trial_id)
+            pre = list(armed.samples)
+            for i, sample in enumerate(pre):  # numbered up to the trial proper's tick 0
+                sample.tick = i - len(pre)
+                recorder.append(sample)
+            for t, change in armed.alpha_changes:
+                self.store.add_event(
+                    "alpha_change", trial_id=trial_id, t=t, detail={**change, "before_start": True}
+                )
+            self._armed = None
+            self._recorder.target = recorder
+            self.loop.before_start = False
             self.loop.restart_ticks()
             self._trial = _RunningTrial(trial_id, spec, self.clock.now())
             self._prev = None
@@ -363,6 +471,13 @@ class ControlService:
                     "goal": spec.goal,
                     "alpha_mode": spec.alpha_mode,
                     "alpha": spec.alpha,
+                    "armed_s": self.clock.now() - armed.armed_t,
+                    "before_start_samples": len(pre),
+                    "dial": {
+                        "absolute": dial.absolute,
+                        "reading": dial.reading,
+                        "overridden": dial_problem is not None,
+                    },
                 },
             )
             return trial_id
@@ -384,6 +499,11 @@ class ControlService:
         def reset() -> None:
             if self._trial is not None:
                 raise ServiceError("cannot reset the scene while a trial runs; stop it first")
+            if self._armed is not None and (task, goal) != (
+                self._armed.spec.task,
+                self._armed.spec.goal,
+            ):
+                self._disarm_now()  # the armed trial's scene is gone
             self._setup_scene(task, goal)
 
         self.submit(reset).result(timeout_s)
@@ -416,6 +536,34 @@ class ControlService:
 
     def _trial_id(self) -> int | None:
         return None if self._trial is None else self._trial.trial_id
+
+    def _arm_now(self, spec: TrialSpec, owner: int | None) -> _ArmedTrial:
+        """Arm ``spec``'s trial (on the control thread): scene, alpha, dial, pre-start record."""
+        self._setup_scene(spec.task, spec.goal)
+        fixed = spec.alpha if spec.alpha_mode == "fixed" else None
+        self.loop.set_alpha_mode(fixed, spec.alpha)
+        if fixed is None:
+            self.hub.reset_dial(spec.alpha)
+        self.alpha_shown, self.blind = spec.show_alpha, spec.blind
+        armed = _ArmedTrial(
+            spec,
+            owner,
+            self.clock.now(),
+            deque(maxlen=max(1, round(PRE_START_MAX_S * self.loop.config.rate_hz))),
+            [],
+        )
+        self._armed = armed
+        self._recorder.target = armed.samples
+        self._prev = None
+        self.loop.before_start = True
+        self._gate.open = True
+        return armed
+
+    def _disarm_now(self) -> None:
+        self._armed = None
+        self._gate.open = False
+        self.loop.before_start = False
+        self._recorder.target = NullRecorder()
 
     def _setup_scene(self, task: str, goal: str) -> None:
         self.robot.reset(task, goal)
@@ -483,6 +631,15 @@ class ControlService:
             times.clear()
         trial = self._trial
         if trial is None:
+            armed = self._armed
+            prev = self._prev
+            if (
+                armed is not None
+                and prev is not None
+                and s.alpha != prev.alpha
+                and len(armed.alpha_changes) < PRE_START_MAX_EVENTS
+            ):
+                armed.alpha_changes.append((s.t, {"from": prev.alpha, "to": s.alpha}))
             self._prev = s
             return
         if s.theta_d == s.theta_d:  # not NaN
@@ -594,6 +751,7 @@ class ControlService:
         """The live state for the experimenter panel (JSON-ready)."""
         s = self.loop.latest
         trial = self._trial
+        armed = self._armed
         out: dict[str, Any] = {
             "state": "estop" if self.loop.halted else ("running" if trial else "idle"),
             "loop_running": self.running,
@@ -616,6 +774,8 @@ class ControlService:
             "alpha": self.loop.alpha,
             "alpha_blinded": self.blind,
             "rehearsal": self.rehearsal,
+            "armed": None if armed is None else self._armed_out(armed),
+            "dial": self._dial_out(),
         }
         if s is not None:
             goal_distance = float(np.linalg.norm(self.loop.p_goal - s.p_tcp))
@@ -640,9 +800,34 @@ class ControlService:
             )
         if self.blind:  # every figure alpha could be read from, not alpha alone
             out.update(dict.fromkeys(BLINDED_LIVE_FIELDS))
+            out["dial"].update(alpha=None, reading=None)
+            if out["armed"] is not None:
+                out["armed"]["alpha_initial"] = None
             if out["trial"] is not None:
                 out["trial"]["theta_d_mean_rad"] = None
         return out
+
+    def _armed_out(self, armed: _ArmedTrial) -> dict[str, Any]:
+        spec = armed.spec
+        return {
+            "task": spec.task,
+            "goal": spec.goal,
+            "alpha_mode": spec.alpha_mode,
+            "alpha_initial": spec.alpha,
+            "armed_s": self.clock.now() - armed.armed_t,
+            "start_problem": self.dial_start_problem(spec),
+        }
+
+    def _dial_out(self) -> dict[str, Any]:
+        """The dial for the panel and the driving page (which resets a relative dial by it)."""
+        dial = self.hub.dial_status()
+        return {
+            "epoch": dial.epoch,
+            "alpha": dial.alpha,
+            "absolute": dial.absolute,
+            "reading": dial.reading,
+            "tolerance": DIAL_START_TOLERANCE,
+        }
 
 
 def _finite(x: float) -> float | None:

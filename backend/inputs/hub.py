@@ -6,13 +6,25 @@ leaves, the lease is free for the next page that asks. The experimenter can
 take the lease over at any time (``claim(..., force=True)``). Every input is
 validated and stamped with the loop clock's time of receipt; an input from a
 page that does not hold the lease is refused and changes nothing.
+
+The dial. A page says what kind of dial it reads (``dial``): ``"relative"``
+(the keyboard's [ and ], an encoder: the page keeps alpha and steps it) or
+``"absolute"`` (a throttle axis: its position *is* alpha). Every trial starts
+its dial at the trial's initial alpha: ``reset_dial`` puts a relative dial
+there at once (inputs still carrying an older ``dial_epoch`` than the reset's
+get the reset's alpha, until the page has set its own dial there and says so
+with the new epoch, which it reads from the live state); an absolute knob
+cannot be set from here and must be brought there by hand (``dial_status``).
+A page that sends no ``dial_epoch`` does not take part in resets: its alpha
+is used as it comes.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 from collections.abc import Callable, Mapping
-from typing import Any
+from typing import Any, Final
 
 from backend.inputs.state import InputState, InvalidInputError
 
@@ -24,6 +36,28 @@ INPUT_FIELDS: dict[str, tuple[type, ...]] = {
     "grasp": (bool,),
     "alpha": (int, float),
 }
+#: Fields a page may add: the kind of dial it reads, and the newest dial reset it applied.
+OPTIONAL_INPUT_FIELDS: dict[str, tuple[type, ...]] = {
+    "dial": (str,),
+    "dial_epoch": (int,),
+}
+DIAL_KINDS: Final = ("relative", "absolute")
+
+
+@dataclasses.dataclass(frozen=True)
+class DialStatus:
+    """What the hub knows of the driver's dial.
+
+    ``epoch`` counts the resets; ``alpha`` is where the newest reset put the
+    dial. ``absolute`` is None before the driver's first input; ``reading``
+    is the dial's newest value as the page read it (a relative dial that has
+    not yet applied the newest reset reads its old value).
+    """
+
+    epoch: int
+    alpha: float
+    absolute: bool | None
+    reading: float | None
 
 
 class NotDriverError(RuntimeError):
@@ -33,10 +67,11 @@ class NotDriverError(RuntimeError):
 def parse_input(fields: Mapping[str, Any], t_read: float) -> InputState:
     """Build an ``InputState`` from a page's message, refusing anything unexpected.
 
-    All of ``INPUT_FIELDS`` are required; unknown fields, wrong types and values
+    All of ``INPUT_FIELDS`` are required, ``OPTIONAL_INPUT_FIELDS`` may be
+    given (``parse_dial`` reads them); unknown fields, wrong types and values
     out of range raise ``InvalidInputError`` naming the field.
     """
-    unknown = sorted(set(fields) - set(INPUT_FIELDS))
+    unknown = sorted(set(fields) - set(INPUT_FIELDS) - set(OPTIONAL_INPUT_FIELDS))
     if unknown:
         raise InvalidInputError(f"unknown input field(s): {', '.join(unknown)}")
     missing = sorted(set(INPUT_FIELDS) - set(fields))
@@ -54,6 +89,20 @@ def parse_input(fields: Mapping[str, Any], t_read: float) -> InputState:
         alpha=float(fields["alpha"]),
         t_read=t_read,
     )
+
+
+def parse_dial(fields: Mapping[str, Any]) -> tuple[bool, int | None]:
+    """(is the dial absolute, the dial epoch or None) of a page's message.
+
+    ``dial`` defaults to relative; a bad kind or epoch raises ``InvalidInputError``.
+    """
+    kind = fields.get("dial", "relative")
+    if kind not in DIAL_KINDS:
+        raise InvalidInputError(f"dial must be one of {', '.join(DIAL_KINDS)}, got {kind!r}")
+    epoch = fields.get("dial_epoch")
+    if epoch is not None and (isinstance(epoch, bool) or not isinstance(epoch, int) or epoch < 0):
+        raise InvalidInputError(f"dial_epoch must be an integer >= 0, got {epoch!r}")
+    return kind == "absolute", epoch
 
 
 class InputHub:
@@ -74,6 +123,10 @@ class InputHub:
         self._clients: set[str] = set()
         self._driver: str | None = None
         self._latest: InputState | None = None
+        self._dial_epoch = 0
+        self._dial_alpha = 0.5
+        self._dial_absolute: bool | None = None
+        self._dial_reading: float | None = None
 
     @property
     def driver(self) -> str | None:
@@ -129,14 +182,43 @@ class InputHub:
         """
         t_read = self._now()
         state = parse_input(fields, t_read)
+        absolute, epoch = parse_dial(fields)
         with self._lock:
             if self._driver != client:
                 raise NotDriverError(
                     f"client {client!r} does not hold the driving lease "
                     f"(held by {self._driver!r}); claim it first"
                 )
+            self._dial_absolute, self._dial_reading = absolute, state.alpha
+            if not absolute and epoch is not None and epoch < self._dial_epoch:
+                # The page has not applied the newest reset yet: its dial is where the reset
+                # put it, whatever the page still reads.
+                state = dataclasses.replace(state, alpha=self._dial_alpha)
             self._latest = state
         return state
+
+    def reset_dial(self, alpha: float) -> int:
+        """Start the dial at ``alpha`` (a trial is armed); returns the new dial epoch.
+
+        A relative dial is there from now on (the newest input's alpha too); an
+        absolute one is only asked to be (see the module docstring).
+        """
+        if not 0.0 <= alpha <= 1.0:
+            raise InvalidInputError(f"dial alpha must be in [0, 1], got {alpha!r}")
+        with self._lock:
+            self._dial_epoch += 1
+            self._dial_alpha = float(alpha)
+            latest = self._latest
+            if latest is not None and not self._dial_absolute:
+                self._latest = dataclasses.replace(latest, alpha=self._dial_alpha)
+            return self._dial_epoch
+
+    def dial_status(self) -> DialStatus:
+        """The driver's dial: the newest reset, its kind and reading (see ``DialStatus``)."""
+        with self._lock:
+            return DialStatus(
+                self._dial_epoch, self._dial_alpha, self._dial_absolute, self._dial_reading
+            )
 
     def read(self, now: float) -> InputState | None:
         """The driver's newest input (the loop judges its age)."""
@@ -144,5 +226,7 @@ class InputHub:
 
     def _set_driver(self, client: str | None, reason: str) -> None:
         old, self._driver = self._driver, client
+        if old != client:  # the new driver's dial is not known until its first input
+            self._dial_absolute = self._dial_reading = None
         if old != client and self._on_lease_change is not None:
             self._on_lease_change(old, client, reason)

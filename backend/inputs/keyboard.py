@@ -66,6 +66,13 @@ class KeyboardInput:
             self._held.discard(key)
             self._state = self._compose(t)
 
+    def reset_dial(self, alpha: float, t: float) -> None:
+        """Put the dial at ``alpha`` (a trial is armed) at loop time ``t`` (s): it is relative."""
+        with self._lock:
+            self._alpha = min(1.0, max(0.0, float(alpha)))
+            if self._state is not None:
+                self._state = self._compose(t)
+
     def refresh(self, t: float) -> None:
         """Re-stamp the current key state at time ``t`` (s), as a held key's repeat does."""
         with self._lock:
