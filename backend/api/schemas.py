@@ -116,6 +116,11 @@ class SessionAction(Strict):
 
     reason: str | None = Field(None, max_length=500, description="why (re-run, skip, unblind)")
     success: bool | None = Field(None, description="confirm: did the grasp succeed")
+    override_dial: bool = Field(
+        False,
+        description="start_trial: start although the absolute dial is not at its start "
+        "(needs a reason; a logged deviation)",
+    )
     revision: int | None = Field(
         None, ge=0, description="the session revision the request saw (refused if stale)"
     )

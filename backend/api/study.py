@@ -85,6 +85,7 @@ def act(session_id: int, body: SessionAction, rt: RuntimeDep) -> dict[str, Any]:
         reason=body.reason,
         success=body.success,
         revision=body.revision,
+        override_dial=body.override_dial,
     )
 
 

@@ -12,6 +12,13 @@ Blinding: a perception-test step shows the experimenter neutral labels (its
 round and position, never its alpha or delta) and hides the live alpha,
 unless the session is unblinded on purpose (a logged action with a reason).
 
+The dial: a session at a trial step that waits for its start (``ready``, not
+paused) has that trial *armed* on the robot (``ControlService.arm``), so the
+dial is live, shown and recorded before the start. When its dial is an
+absolute knob away from the initial alpha, *start* is refused with what to do
+(``dial_start_problem`` in the view); the experimenter may start anyway with
+``override_dial`` and a reason, a logged deviation (``dial_not_at_start``).
+
 The tablet holds a token scoped to one session (only its SHA-256 is stored;
 pairing again replaces it). It sees the current question set of its session
 and nothing else.
@@ -31,7 +38,7 @@ from typing import Any, Final
 
 from sqlalchemy.exc import IntegrityError
 
-from backend.control.service import ControlService, ServiceError, TrialSpec
+from backend.control.service import ControlService, DialNotAtStartError, ServiceError, TrialSpec
 from backend.study import runner
 from backend.study.instruments import INSTRUMENTS, AnswerError, score, validate_answers
 from backend.study.plan import MAX_SEED, PHASES, Plan, PlanError, Step, draw_plan, load_plan
@@ -252,6 +259,7 @@ class StudyService:
                 {"participant": participant["code"], "plan_version": plan.plan_version},
             )
             sid = self.store.add_session(participant_id, state, [record])
+            self._sync_arm(sid)
         log.info("session %d started for participant %s", sid, participant["code"])
         return self.view(sid)
 
@@ -332,6 +340,7 @@ class StudyService:
             "phase_title": PHASES[step.phase] if step else None,
             "step": public_step(step, state) if step else None,
             "guidance": _guidance(step, state),
+            "dial_start_problem": self._dial_start_problem(step, state),
             "actions": actions,
             "tablet": self._tablet_progress(row),
             "outline": outline,
@@ -349,8 +358,13 @@ class StudyService:
         reason: str | None = None,
         success: bool | None = None,
         revision: int | None = None,
+        override_dial: bool = False,
     ) -> dict[str, Any]:
-        """Apply the experimenter's action ``name``; the new view, or a refusal that says why."""
+        """Apply the experimenter's action ``name``; the new view, or a refusal that says why.
+
+        ``override_dial`` (``start_trial`` only, with a reason): start although the
+        absolute dial is not at the initial alpha, a logged deviation.
+        """
         if reason is not None and len(reason) > REASON_MAX_LEN:
             raise InvalidError(f"a reason is at most {REASON_MAX_LEN} characters")
         if name in runner.SYSTEM_ACTIONS:
@@ -365,10 +379,52 @@ class StudyService:
             if name == "stop_trial":
                 self._stop_trial(row)
             elif name == "start_trial":
-                self._start_trial(row)
+                self._start_trial(row, override_dial=override_dial, reason=reason)
             else:
                 self._transition(row, Action(name, reason=reason, success=success))
+            self._sync_arm(session_id)
         return self.view(session_id)
+
+    def _spec(self, step: Step, state: SessionState) -> TrialSpec:
+        """The control service's request for trial step ``step``."""
+        assert step.task and step.goal and step.alpha_mode and step.alpha is not None
+        return TrialSpec(
+            step.task,
+            step.goal,
+            step.alpha_mode,
+            step.alpha,
+            show_alpha=step.show_alpha,
+            blind=is_blind(step, state),
+        )
+
+    def _waits_for_start(self, step: Step | None, state: SessionState) -> bool:
+        return (
+            step is not None
+            and step.kind == "trial"
+            and state.stage == "ready"
+            and not state.paused
+        )
+
+    def _dial_start_problem(self, step: Step | None, state: SessionState) -> str | None:
+        if self.control is None or step is None or not self._waits_for_start(step, state):
+            return None
+        return self.control.dial_start_problem(self._spec(step, state))
+
+    def _sync_arm(self, session_id: int) -> None:
+        """Arm the session's trial when it waits for its start; disarm it otherwise."""
+        if self.control is None:
+            return
+        row = self.store.session(session_id)
+        if row is None:
+            return
+        step = runner.current_step(row.plan, row.state)
+        try:
+            if step is not None and self._waits_for_start(step, row.state):
+                self.control.arm(self._spec(step, row.state), owner=row.id)
+            else:
+                self.control.disarm(owner=row.id)
+        except ServiceError as exc:  # e.g. another trial runs: start_trial arms it later
+            log.info("session %d: its trial is not armed: %s", session_id, exc)
 
     def _save(
         self,
@@ -386,12 +442,15 @@ class StudyService:
                 f"session {row.id} changed meanwhile; reload and try again"
             ) from exc
 
-    def _transition(self, row: SessionRow, action: Action) -> int:
+    def _transition(
+        self, row: SessionRow, action: Action, extra: Sequence[runner.Record] = ()
+    ) -> int:
         try:
             t = runner.apply(row.plan, row.state, action)
         except TransitionError as exc:
             raise ConflictError(str(exc)) from exc
-        rev = self._save(row, t.state, t.records, confirm_trial=t.confirm_trial)
+        records = (*t.records, *extra)
+        rev = self._save(row, t.state, records, confirm_trial=t.confirm_trial)
         if action.name in ("unblind", "blind") and self.control is not None:
             newest = self._newest_trial
             if (
@@ -402,7 +461,9 @@ class StudyService:
                 self.control.blind = is_blind(newest[2], t.state)
         return rev
 
-    def _start_trial(self, row: SessionRow) -> None:
+    def _start_trial(
+        self, row: SessionRow, *, override_dial: bool = False, reason: str | None = None
+    ) -> None:
         plan, state = row.plan, row.state
         try:
             runner.apply(plan, state, Action("start_trial"))
@@ -410,17 +471,15 @@ class StudyService:
             raise ConflictError(str(exc)) from exc
         if self.control is None:
             raise ConflictError("no robot is connected")
+        if override_dial and not (reason and reason.strip()):
+            raise ConflictError(
+                "starting with the dial away from its start needs a reason "
+                "(it is logged as a deviation)"
+            )
         step = runner.current_step(plan, state)
-        assert step is not None and step.task and step.goal and step.alpha_mode
-        assert step.alpha is not None
-        spec = TrialSpec(
-            step.task,
-            step.goal,
-            step.alpha_mode,
-            step.alpha,
-            show_alpha=step.show_alpha,
-            blind=is_blind(step, state),
-        )
+        assert step is not None
+        spec = self._spec(step, state)
+        dial_problem = self.control.dial_start_problem(spec)
         study = {
             "session_id": row.id,
             "phase": step.phase,
@@ -433,12 +492,35 @@ class StudyService:
             "attempt": state.attempt,
         }
         try:
-            trial_id = self.control.start_trial(spec, study=study)
+            trial_id = self.control.start_trial(spec, study=study, override_dial=override_dial)
+        except DialNotAtStartError as exc:
+            raise ConflictError(
+                f"{exc}; or start anyway with override_dial and a reason (a deviation)"
+            ) from exc
         except ServiceError as exc:
             raise ConflictError(str(exc)) from exc
         self._newest_trial = (row.id, trial_id, step)
+        extra = []
+        if dial_problem is not None:
+            dial = self.control.hub.dial_status()
+            extra.append(
+                runner.Record(
+                    "deviation",
+                    {
+                        "action": "start_trial",
+                        "step": step.id,
+                        "attempt": state.attempt,
+                        "trial_id": trial_id,
+                        "deviation": "dial_not_at_start",
+                        "reason": reason,
+                        "problem": dial_problem,
+                        "dial_reading": dial.reading,
+                        "alpha_initial": spec.alpha,
+                    },
+                )
+            )
         # The trial may end (and report) before this is stored: the report waits for the lock.
-        self._transition(row, Action("trial_started", trial_id=trial_id))
+        self._transition(row, Action("trial_started", trial_id=trial_id), extra)
 
     def _stop_trial(self, row: SessionRow) -> None:
         if row.state.stage != "running":
@@ -629,6 +711,7 @@ class StudyService:
             if len(pending) == 1:  # the last screen of the step: the step is done with it
                 t = runner.apply(row.plan, row.state, Action("survey_completed"))
                 self._save(row, t.state, (record, *t.records), answers=saved)
+                self._sync_arm(row.id)
             else:
                 self._save(row, row.state, [record], answers=saved)
         return {"saved": True, "duplicate": False}
