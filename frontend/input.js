@@ -8,6 +8,13 @@
 // stale on the server after 100 ms, and the arm stops. The page says so when hidden.
 // Input is polled and sent on a 60 Hz timer rather than on animation frames: the 3D view
 // in the same page can make frames slow, and a slow frame must not starve the input.
+//
+// The dial: the keyboard's [ and ] (and a joystick axis mapped as a relative encoder) step
+// the page's own alpha, a relative dial; a throttle axis mapped as absolute *is* alpha.
+// Every trial starts its dial at the trial's initial alpha: the live state carries the
+// server's newest dial reset (`dial.epoch`, `dial.alpha`); a relative dial jumps there, and
+// each input says which reset it has applied (`dial_epoch`) and what kind of dial it reads
+// (`dial`). An absolute knob must be brought there by hand (the panel says so).
 "use strict";
 
 const SoaInput = (() => {
@@ -15,6 +22,7 @@ const SoaInput = (() => {
     // Logitech Extreme 3D Pro in Chromium on Linux: 0 = x, 1 = y, 2 = twist, 3 = throttle.
     x_axis: 0, y_axis: 1, twist_axis: 2, dial_axis: 3, grasp_button: 0,
     invert_x: false, invert_y: true, invert_twist: false, invert_dial: true,
+    dial_kind: "absolute",
   };
   const KEY_AXES = {
     ArrowUp: ["y", 1], w: ["y", 1], ArrowDown: ["y", -1], s: ["y", -1],
@@ -43,6 +51,10 @@ const SoaInput = (() => {
       this.onError = onError || (() => {});
       this.held = new Set();
       this.alpha = 0.5;
+      // The newest dial reset this page applied (null before the first live state).
+      this.dialEpoch = null;
+      this.dialKind = "relative";
+      this.lastDialAxis = null;
       this.mappings = {};
       this.os = detectOs();
       this.isDriver = false;
@@ -97,7 +109,7 @@ const SoaInput = (() => {
       this.ws = ws;
       ws.onmessage = (ev) => {
         const msg = JSON.parse(ev.data);
-        if (msg.type === "state") this.onState(msg);
+        if (msg.type === "state") { this._applyDialReset(msg.dial); this.onState(msg); }
         else if (msg.type === "lease") { this.isDriver = msg.driver; this.onLease(msg); this.onStatus(this.status()); }
         else if (msg.type === "error") this.onError(msg.error);
       };
@@ -107,6 +119,15 @@ const SoaInput = (() => {
         this.onStatus(this.status());
         setTimeout(() => this._connect(), 1000);
       };
+    }
+
+    // A new reset puts a relative dial at the trial's initial alpha; an absolute knob stays
+    // where it is (the person must turn it there).
+    _applyDialReset(dial) {
+      if (!dial || dial.alpha === null || dial.alpha === undefined) return;
+      if (this.dialEpoch !== null && dial.epoch <= this.dialEpoch) return;
+      if (this.dialKind !== "absolute") this.alpha = dial.alpha;
+      this.dialEpoch = dial.epoch;
     }
 
     _send(obj) {
@@ -132,6 +153,7 @@ const SoaInput = (() => {
       }
       const pad = this.gamepad();
       let raw = null;
+      let dialKind = "relative";
       if (pad) {
         const m = this.mappingFor(pad);
         const ax = (i, inv) => (i === null || i === undefined || i >= pad.axes.length) ? 0 : (inv ? -1 : 1) * (pad.axes[i] || 0);
@@ -141,13 +163,24 @@ const SoaInput = (() => {
         const b = pad.buttons[m.grasp_button];
         out.grasp = out.grasp || !!(b && b.pressed);
         if (m.dial_axis !== null && m.dial_axis !== undefined && m.dial_axis < pad.axes.length) {
-          out.alpha = clamp((ax(m.dial_axis, m.invert_dial) + 1) / 2, 0, 1);
-          this.alpha = out.alpha;
+          const position = clamp((ax(m.dial_axis, m.invert_dial) + 1) / 2, 0, 1);
+          if (m.dial_kind === "relative") {
+            // An encoder: its movement steps alpha, from wherever the trial's reset put it.
+            if (this.lastDialAxis !== null) this.alpha = clamp(this.alpha + position - this.lastDialAxis, 0, 1);
+            this.lastDialAxis = position;
+          } else {
+            this.alpha = position;
+            dialKind = "absolute";
+          }
+          out.alpha = this.alpha;
         }
         raw = { id: pad.id, axes: Array.from(pad.axes), buttons: pad.buttons.map((bb) => bb.pressed) };
       }
       for (const k of ["x", "y", "twist"]) out[k] = clamp(Number.isFinite(out[k]) ? out[k] : 0, -1, 1);
       out.alpha = clamp(Number.isFinite(out.alpha) ? out.alpha : 0.5, 0, 1);
+      this.dialKind = dialKind;
+      out.dial = dialKind;
+      if (this.dialEpoch !== null) out.dial_epoch = this.dialEpoch;
       return { input: out, raw };
     }
 

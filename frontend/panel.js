@@ -82,6 +82,9 @@
     $("estop-release").hidden = !s.estop;
     $("l-trial").textContent = s.trial ? `#${s.trial.id} ${s.trial.task}/${s.trial.goal} ${fmt(s.trial.elapsed_s, 1)} s` : `idle (${s.task}/${s.goal})`;
     $("l-alpha").textContent = s.alpha_blinded ? "blind (perception test)" : fmt(s.alpha, 2);
+    const problem = s.armed && s.armed.start_problem;
+    $("l-dial").textContent = problem ? problem : "";
+    $("l-dial").hidden = !problem;
     $("l-tcp").textContent = s.p_tcp ? s.p_tcp.map((v) => fmt(v, 3)).join(", ") : "–";
     $("l-theta").textContent = deg(s.theta_d_rad);
     $("l-theta-mean").textContent = s.trial ? deg(s.trial.theta_d_mean_rad) : "–";
@@ -151,16 +154,18 @@
       sel.value = m[f] === null || m[f] === undefined ? "" : String(m[f]);
     }
     for (const f of INVERT_FIELDS) $("m-" + f).checked = !!m[f];
+    $("m-dial_kind").value = m.dial_kind || "absolute";
   }
 
   function mappingFromForm(pad) {
     const m = { gamepad_id: pad.id, os: driver.os };
     for (const f of MAP_FIELDS) { const v = $("m-" + f).value; m[f] = v === "" ? null : Number(v); }
     for (const f of INVERT_FIELDS) m[f] = $("m-" + f).checked;
+    m.dial_kind = $("m-dial_kind").value;
     return m;
   }
 
-  for (const f of [...MAP_FIELDS, ...INVERT_FIELDS]) {
+  for (const f of [...MAP_FIELDS, ...INVERT_FIELDS, "dial_kind"]) {
     $("m-" + f).addEventListener("change", () => {
       const pad = driver.gamepad();
       if (pad) driver.mappings[pad.id + "|" + driver.os] = mappingFromForm(pad);

@@ -81,11 +81,14 @@
     continue: "Continue", start_trial: "Start trial", stop_trial: "Stop trial",
     repeat: "Repeat this trial", rerun: "Re-run trial…", skip: "Skip step…", pause: "Pause",
     resume: "Resume", unblind: "Unblind α…", blind: "Blind α again",
+    start_trial_override: "Start anyway: dial not at its start…",
   };
-  const NEEDS_REASON = new Set(["rerun", "skip", "unblind"]);
+  const NEEDS_REASON = new Set(["rerun", "skip", "unblind", "start_trial_override"]);
 
   async function act(action, extra = {}) {
     const body = { action, revision: view.revision, ...extra };
+    // Starting with an absolute dial away from its start is a logged deviation.
+    if (action === "start_trial_override") Object.assign(body, { action: "start_trial", override_dial: true });
     if (NEEDS_REASON.has(action)) {
       const reason = $("reason").value.trim();
       if (!reason) {
@@ -162,7 +165,12 @@
     $("s-placement").textContent = g.placement || "";
     $("s-proposal").textContent = g.proposal || "";
     $("s-blind").textContent = view.unblinded ? "α unblinded for the experimenter" : "";
-    actionButtons(view.actions);
+    const dial = view.dial_start_problem;
+    $("s-dial").textContent = dial ? dial.charAt(0).toUpperCase() + dial.slice(1) : "";
+    $("s-dial").hidden = !dial;
+    const actions = [...view.actions];
+    if (dial && actions.includes("start_trial")) actions.push("start_trial_override");
+    actionButtons(actions);
     const t = view.tablet;
     const screen = t.screen ? ` · screen ${t.screen.answered + (t.screen.waiting_for ? 1 : 0)} of ${t.screen.total}` +
       (t.screen.waiting_for ? ` (waiting for "${t.screen.waiting_for}")` : "") : "";

@@ -136,7 +136,7 @@ def start_trial(body: TrialCreate, rt: RuntimeDep) -> TrialStarted:
     except ServiceError as exc:
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)) from exc
     try:
-        return TrialStarted(id=rt.service.start_trial(spec))
+        return TrialStarted(id=rt.service.start_trial(spec, override_dial=body.override_dial))
     except ServiceError as exc:
         raise _conflict(exc) from exc
 

@@ -29,6 +29,11 @@ class TrialCreate(Strict):
     )
     alpha: float = Field(0.5, ge=0.0, le=1.0, description="fixed alpha, or the dial's start")
     show_alpha: bool = Field(True, description="show alpha on the participant's display")
+    override_dial: bool = Field(
+        False,
+        description="start although the absolute dial is not at its start (recorded in the "
+        "trial_start event)",
+    )
 
 
 class TrialStop(Strict):
@@ -78,6 +83,8 @@ class GamepadMapping(Strict):
     invert_y: bool = True
     invert_twist: bool = False
     invert_dial: bool = True
+    #: A throttle's position is alpha (absolute); an encoder's movement steps it (relative).
+    dial_kind: Literal["absolute", "relative"] = "absolute"
 
 
 class Login(Strict):

@@ -3,8 +3,11 @@
 Protocol (JSON text messages):
 
 - page -> server ``{"type": "input", "x": .., "y": .., "twist": .., "grasp": .., "alpha": ..}``
-  (axes in [-1, 1], alpha in [0, 1]; every field required, no others), at the
-  page's frame rate; stamped with the time of receipt.
+  (axes in [-1, 1], alpha in [0, 1]; every field required), at the page's
+  frame rate; stamped with the time of receipt. Optional: ``"dial"``
+  (``"relative"``, the default, or ``"absolute"``) and ``"dial_epoch"`` (the
+  newest dial reset the page applied, from the state's ``dial.epoch``); see
+  ``backend.inputs.hub``. No other fields.
 - page -> server ``{"type": "claim", "force": false}`` asks for the driving lease
   (``force`` takes it over: the experimenter); ``{"type": "release"}`` gives it up.
 - server -> page ``{"type": "lease", "driver": bool, "holder": id|null, "you": id}``

@@ -401,8 +401,9 @@ class ControlService:
         if abs(dial.reading - spec.alpha) <= DIAL_START_TOLERANCE + 1e-9:
             return None
         return (
-            f"set the dial to {spec.alpha:.0%}: it reads {dial.reading:.0%} (the trial starts "
-            f"when it is within {DIAL_START_TOLERANCE:.1%}, or override it as a deviation)"
+            f"set the dial to {spec.alpha * 100:.0f} %: it reads {dial.reading * 100:.0f} % "
+            f"(the trial starts within ±{DIAL_START_TOLERANCE * 100:.1f} % of it, or start it "
+            "anyway as a logged deviation)"
         )
 
     def start_trial(

@@ -217,8 +217,8 @@ def test_an_absolute_dial_must_be_brought_to_the_start_or_overridden(open_servic
     assert wait_until(lambda: service.hub.dial_status().reading == 0.8, 5.0)
     service.arm(DIAL)
     problem = service.snapshot()["armed"]["start_problem"]
-    assert problem is not None and "50%" in problem and "80%" in problem
-    with pytest.raises(DialNotAtStartError, match="set the dial to 50%"):
+    assert problem is not None and "50 %" in problem and "80 %" in problem
+    with pytest.raises(DialNotAtStartError, match="set the dial to 50 %"):
         service.start_trial(DIAL)
     assert store_of(service).list_trials() == []  # a refused start leaves no trial behind
     time.sleep(0.2)

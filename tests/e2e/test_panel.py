@@ -139,3 +139,67 @@ def test_a_whole_trial_from_the_panel(browser: Browser, server: Server, tmp_path
     participant.screenshot(path=str(tmp_path / "participant.png"))
     display_context.close()
     context.close()
+
+
+def open_panel(browser: Browser, server: Server, *, pad: bool) -> tuple[Page, list[str]]:
+    """A panel page that drives, with the injected joystick or with the keyboard only."""
+    context = browser.new_context(viewport={"width": 1100, "height": 700})
+    if pad:
+        context.add_init_script(FAKE_PAD)
+    page = context.new_page()
+    errors: list[str] = []
+    page.on("pageerror", lambda exc: errors.append(str(exc)))
+    page.goto(server.base_url + "/")
+    expect(page.get_by_test_id("state")).to_have_text("idle", timeout=20_000)
+    expect(page.get_by_test_id("input-status")).to_contain_text("this page drives")
+    page.get_by_test_id("mode-dial").check()
+    return page, errors
+
+
+def test_every_dial_trial_starts_its_dial_at_half(browser: Browser, server: Server):
+    """A keyboard dial left at 0.8 is at 0.5 in the next trial; a throttle must be put there."""
+    page, errors = open_panel(browser, server, pad=False)
+    # The keyboard's dial: ] six times in the first trial.
+    page.get_by_test_id("start").click(no_wait_after=True)
+    expect(page.get_by_test_id("state")).to_have_text("running", timeout=10_000)
+    page.locator("body").click(position={"x": 5, "y": 5})
+    for _ in range(6):
+        page.keyboard.press("]")
+    expect(page.get_by_test_id("live-alpha")).to_have_text("0.80", timeout=5_000)
+    page.get_by_test_id("stop-abort").click()
+    expect(page.get_by_test_id("state")).to_have_text("idle", timeout=10_000)
+    expect(page.get_by_test_id("live-alpha")).to_have_text("0.80")
+
+    # The next trial's dial starts at 0.5, and counts from there.
+    page.get_by_test_id("start").click(no_wait_after=True)
+    expect(page.get_by_test_id("state")).to_have_text("running", timeout=10_000)
+    expect(page.get_by_test_id("live-alpha")).to_have_text("0.50", timeout=5_000)
+    assert page.evaluate("window.soaDriver.alpha") == 0.5
+    page.locator("body").click(position={"x": 5, "y": 5})
+    page.keyboard.press("]")
+    expect(page.get_by_test_id("live-alpha")).to_have_text("0.55", timeout=5_000)
+    page.get_by_test_id("stop-abort").click()
+    expect(page.get_by_test_id("state")).to_have_text("idle", timeout=10_000)
+    with server.api() as api:
+        trial = api.get("/api/trials?limit=1").json()[0]
+    assert trial["alpha_initial"] == 0.5
+    assert not errors, errors
+    page.context.close()
+
+    # A throttle left at 80 % (axis -0.6, inverted): the start is refused with what to do.
+    page, errors = open_panel(browser, server, pad=True)
+    page.evaluate("window.dispatchEvent(new Event('gamepadconnected'))")
+    set_pad(page, axes=[0, 0, 0, -0.6])
+    expect(page.get_by_test_id("pad-name")).to_contain_text("Extreme 3D")
+    wait_for(lambda: page.evaluate("window.soaDriver.last.input.alpha") == 0.8, 5.0, "the throttle")
+    page.get_by_test_id("start").click(no_wait_after=True)
+    expect(page.get_by_test_id("message")).to_contain_text("set the dial to 50 %", timeout=5_000)
+    expect(page.get_by_test_id("message")).to_contain_text("80 %")
+    expect(page.get_by_test_id("state")).to_have_text("idle")
+    set_pad(page, axes=[0, 0, 0, 0.02])  # 49 %: close enough
+    page.get_by_test_id("start").click(no_wait_after=True)
+    expect(page.get_by_test_id("state")).to_have_text("running", timeout=10_000)
+    page.get_by_test_id("stop-abort").click()
+    expect(page.get_by_test_id("state")).to_have_text("idle", timeout=10_000)
+    assert not errors, errors
+    page.context.close()

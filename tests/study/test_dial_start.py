@@ -56,10 +56,10 @@ def test_a_dial_trial_waits_for_the_knob_or_a_logged_override(rig):
     assert control.armed_spec is not None and control.armed_spec.alpha_mode == "dial"
     assert wait_until(lambda: control.loop.alpha == 0.8, 5.0)  # the knob is alpha, live
     view = study.view(sid)
-    assert "set the dial to 50%" in view["dial_start_problem"]
-    assert "80%" in view["dial_start_problem"]
+    assert "set the dial to 50 %" in view["dial_start_problem"]
+    assert "80 %" in view["dial_start_problem"]
 
-    with pytest.raises(ConflictError, match="set the dial to 50%"):
+    with pytest.raises(ConflictError, match="set the dial to 50 %"):
         study.act(sid, "start_trial")
     with pytest.raises(ConflictError, match="reason"):
         study.act(sid, "start_trial", override_dial=True)
