@@ -439,7 +439,7 @@ class ControlService:
             study=study,
         )
 
-        def begin() -> int:
+        def begin() -> tuple[int, deque[Sample]]:
             if self._trial is not None:
                 raise ServiceError(f"trial {self._trial.trial_id} is still running")
             armed = self._armed
@@ -448,10 +448,7 @@ class ControlService:
             if self.rehearsal:
                 self._drive_scripted(trial_id, spec)
             recorder = self.store.recorder_for(trial_id)
-            pre = list(armed.samples)
-            for i, sample in enumerate(pre):  # numbered up to the trial proper's tick 0
-                sample.tick = i - len(pre)
-                recorder.append(sample)
+            pre = armed.samples  # handed to the writer by the caller: a tick must stay short
             for t, change in armed.alpha_changes:
                 self.store.add_event(
                     "alpha_change", trial_id=trial_id, t=t, detail={**change, "before_start": True}
@@ -481,13 +478,21 @@ class ControlService:
                     },
                 },
             )
-            return trial_id
+            return trial_id, pre
 
         try:
-            return int(self.submit(begin).result(timeout_s))
+            trial_id, pre = self.submit(begin).result(timeout_s)
         except Exception:
             self.store.finish_trial(trial_id, "aborted", None)
             raise
+        # The armed ticks, numbered up to the trial proper's tick 0 (the control thread has
+        # let go of them: it records into the trial's own recorder now).
+        early = self.store.recorder_for(trial_id)
+        n = len(pre)
+        for i, sample in enumerate(pre):
+            sample.tick = i - n
+            early.append(sample)
+        return int(trial_id)
 
     def stop_trial(self, status: TrialStatus = "aborted", timeout_s: float = 5.0) -> int:
         """End the running trial with ``status``; returns its id."""
