@@ -452,7 +452,14 @@ def _trial_codebook() -> list[CodebookEntry]:
             "rad",
             "mean theta_d over the samples where it is defined (empty theta_d skipped)",
         ),
-        _e(f, "samples_count", "integer", "count", "samples recorded"),
+        _e(
+            f,
+            "samples_count",
+            "integer",
+            "count",
+            "samples of the trial proper; this and every metric above leave out the ticks "
+            "before the start (samples.before_start)",
+        ),
         _e(f, "round", "integer", "", "perception test round, 1-5; empty outside the test"),
         _e(
             f,
