@@ -151,6 +151,8 @@ def open_panel(browser: Browser, server: Server, *, pad: bool) -> tuple[Page, li
     page.on("pageerror", lambda exc: errors.append(str(exc)))
     page.goto(server.base_url + "/")
     expect(page.get_by_test_id("state")).to_have_text("idle", timeout=20_000)
+    expect(page.get_by_test_id("input-status")).to_contain_text("connected")
+    page.get_by_test_id("take-over").click()  # another page may still hold the lease
     expect(page.get_by_test_id("input-status")).to_contain_text("this page drives")
     page.get_by_test_id("mode-dial").check()
     return page, errors
