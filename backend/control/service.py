@@ -66,8 +66,10 @@ BLINDED_LIVE_FIELDS = ("alpha", "a_user", "a_robot", "a_out", "theta_d_rad")
 TrialStatus = Literal["ok", "aborted", "interrupted"]
 #: How close an absolute dial must be to the trial's initial alpha for the trial to start.
 DIAL_START_TOLERANCE = 0.025
-#: How much of the armed time before a start is kept as ``before_start`` samples (s).
-PRE_START_MAX_S = 60.0
+#: How much of the armed time before a start is kept as ``before_start`` samples (s of loop
+#: time): the seconds before the start at the full rate, without letting a long wait (the
+#: object being placed) outweigh the trial itself; ``alpha_change`` events cover it all.
+PRE_START_MAX_S = 10.0
 #: At most this many ``alpha_change`` events are kept from the armed time before a start.
 PRE_START_MAX_EVENTS = 10_000
 
