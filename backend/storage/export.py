@@ -84,6 +84,7 @@ from sqlalchemy import (
 )
 
 from backend.storage.db import json_dumps
+from backend.storage.measures import CHANGE_PAUSE_S, PERCEPTIBLE_RANGE
 from backend.storage.models import (
     EVENT_COLUMNS,
     EVENT_KINDS,
@@ -417,7 +418,9 @@ def _trial_codebook() -> list[CodebookEntry]:
             "grasp_success",
             "boolean",
             "",
-            "object lifted (1), not (0), empty = no grasp verdict (the robot's verdict)",
+            "the twin's verdict: the object was held by both finger pads and rose with the "
+            "lift (1), not (0); empty = no grasp verdict. The study's verdict is "
+            "success_confirmed; the paper's criterion is grasp_success_first_close",
         ),
         _e(f, "duration_s", "float", "s", "loop time from the first to the last sample"),
         _e(
@@ -425,16 +428,26 @@ def _trial_codebook() -> list[CodebookEntry]:
             "path_length_m",
             "float",
             "m",
-            "TCP path length: sum of |Δp_tcp| between consecutive samples",
+            "TCP path length of the whole trial: sum of |Δp_tcp| between consecutive samples, "
+            "the robot's grasp motion (approach and lift) included",
         ),
-        _e(f, "alpha_mean", "float", "1", "mean alpha over the samples"),
-        _e(f, "alpha_std", "float", "1", "population standard deviation of alpha over the samples"),
+        _e(f, "alpha_mean", "float", "1", "mean alpha over the samples (exact when constant)"),
+        _e(
+            f,
+            "alpha_std",
+            "float",
+            "1",
+            "population standard deviation of alpha over the samples; exactly 0 when alpha "
+            "never changed",
+        ),
         _e(
             f,
             "alpha_changes",
             "integer",
             "count",
-            "samples whose alpha differs from the previous sample's",
+            "changes of alpha as a person makes them: a sample whose alpha differs from the "
+            f"previous one is a changed sample, and a run of changed samples with pauses of at "
+            f"most {CHANGE_PAUSE_S} s between them is one change",
         ),
         _e(
             f,
@@ -477,6 +490,37 @@ def _trial_codebook() -> list[CodebookEntry]:
             "",
             "grasp success the experimenter accepted for the step, 1/0; empty = not "
             "accepted (e.g. interrupted and re-run) or not a study trial",
+        ),
+        _e(f, "alpha_start", "float", "1", "alpha at the trial's start (its first sample)"),
+        _e(f, "alpha_min", "float", "1", "smallest alpha over the samples"),
+        _e(f, "alpha_max", "float", "1", "largest alpha over the samples"),
+        _e(f, "alpha_final", "float", "1", "alpha at the trial's end (its last sample)"),
+        _e(
+            f,
+            "alpha_perceptible_change",
+            "boolean",
+            "",
+            f"alpha_max − alpha_min ≥ {PERCEPTIBLE_RANGE} (the smallest Δ the paper found "
+            "perceived), 1/0",
+        ),
+        _e(
+            f,
+            "path_length_to_grasp_m",
+            "float",
+            "m",
+            "TCP path length until the grasp started (the grasp button; the robot's own "
+            "approach and lift left out): the participant's own trajectory, the length the "
+            "paper's RQ3 relates to the sense of agency. The whole path_length_m when no "
+            "grasp started",
+        ),
+        _e(
+            f,
+            "grasp_success_first_close",
+            "boolean",
+            "",
+            "the paper's criterion: the object was inside the gripper (both finger pads "
+            "pressing on it) after its first closing (1), not (0); empty = the gripper did not "
+            "close, or a trial recorded before this was measured",
         ),
         _e(f, "participant_code", "string", "", _CODE_MEANING + "; empty outside a session"),
     ]

@@ -171,6 +171,16 @@ class Trial(Base):
     # What the experimenter confirmed (study trials): the success they accepted for the
     # step (NULL: not confirmed, e.g. re-run after an interruption).
     success_confirmed: Mapped[bool | None] = mapped_column(Boolean, nullable=True)
+    # The measures added by migration 0004 (``backend.storage.measures``), and the
+    # robot's verdict by the paper's criterion (the object between the fingers after
+    # the first closing) beside ``grasp_success`` (held and rose).
+    alpha_start: Mapped[float | None] = mapped_column(Double, nullable=True)
+    alpha_min: Mapped[float | None] = mapped_column(Double, nullable=True)
+    alpha_max: Mapped[float | None] = mapped_column(Double, nullable=True)
+    alpha_final: Mapped[float | None] = mapped_column(Double, nullable=True)
+    alpha_perceptible_change: Mapped[bool | None] = mapped_column(Boolean, nullable=True)
+    path_length_to_grasp_m: Mapped[float | None] = mapped_column(Double, nullable=True)
+    grasp_success_first_close: Mapped[bool | None] = mapped_column(Boolean, nullable=True)
 
 
 def _f() -> Mapped[float]:

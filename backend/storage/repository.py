@@ -6,18 +6,8 @@ Every method commits before it returns. ``Repository`` returns detached
 Metrics (``finish_trial``, ``compute_metrics``) are computed from the trial's
 *committed* samples: when the samples come through a ``SampleWriter``, call
 ``writer.flush()`` first. They are a streaming pass over the samples in tick
-order (``chunk_rows`` at a time), so memory does not grow with the trial:
-
-- ``samples_count``: number of samples.
-- ``duration_s``: loop time from the first to the last sample (s).
-- ``path_length_m``: sum over consecutive samples of |Δp_tcp| (m); a step with
-  a NULL (non-finite) coordinate is skipped.
-- ``alpha_mean``, ``alpha_std``: mean and population standard deviation
-  (ddof = 0) of alpha over the samples, NULL alpha skipped.
-- ``alpha_changes``: number of samples whose alpha differs from the previous
-  sample's.
-- ``theta_d_mean_rad``: mean disagreement angle (rad) over the samples where
-  it is defined (NULL, i.e. NaN, skipped); NULL when it never is.
+order (``chunk_rows`` at a time), so memory does not grow with the trial; the
+rules are ``backend.storage.measures``'s.
 """
 
 from __future__ import annotations
@@ -26,14 +16,15 @@ import datetime as dt
 import logging
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from sqlalchemy import Engine, insert, select, update
+from sqlalchemy import Engine, case, insert, select, update
 from sqlalchemy.orm import Session
 
+from backend.storage.measures import TrialMeasures, TrialMetrics
 from backend.storage.models import ALPHA_MODES, TRIAL_STATUSES, Event, SampleRow, Trial
+from sim.grasp_phase import GraspPhase
 
 log = logging.getLogger(__name__)
 
@@ -58,31 +49,6 @@ class TrialNotFoundError(LookupError):
     """No trial has that id."""
 
 
-@dataclass(frozen=True)
-class TrialMetrics:
-    """What ``compute_metrics`` found in a trial's samples (units as in ``trials``)."""
-
-    samples_count: int
-    duration_s: float | None
-    path_length_m: float | None
-    alpha_mean: float | None
-    alpha_std: float | None
-    alpha_changes: int
-    theta_d_mean_rad: float | None
-
-    def as_columns(self) -> dict[str, Any]:
-        """The metrics as ``trials`` column values."""
-        return {
-            "samples_count": self.samples_count,
-            "duration_s": self.duration_s,
-            "path_length_m": self.path_length_m,
-            "alpha_mean": self.alpha_mean,
-            "alpha_std": self.alpha_std,
-            "alpha_changes": self.alpha_changes,
-            "theta_d_mean_rad": self.theta_d_mean_rad,
-        }
-
-
 def _utcnow() -> dt.datetime:
     return dt.datetime.now(dt.UTC)
 
@@ -94,10 +60,6 @@ def _aware(at: dt.datetime | None) -> dt.datetime:
     if at.tzinfo is None or at.utcoffset() is None:
         raise ValueError(f"naive datetime {at!r}: give an aware one (UTC)")
     return at
-
-
-def _f(x: float) -> float | None:
-    return x if math.isfinite(x) else None
 
 
 class Repository:
@@ -232,76 +194,22 @@ class Repository:
     def compute_metrics(self, trial_id: int) -> TrialMetrics:
         """The metrics of trial ``trial_id`` from its committed samples (see the module doc)."""
         s = SampleRow
+        grasping = case((s.grasp_phase == GraspPhase.IDLE.value, 0), else_=1)
         stmt = (
-            select(s.t, s.alpha, s.theta_d, s.p_tcp_x, s.p_tcp_y, s.p_tcp_z)
+            select(s.t, s.alpha, s.theta_d, s.p_tcp_x, s.p_tcp_y, s.p_tcp_z, grasping)
             .where(s.trial_id == trial_id)
             .order_by(s.tick)
         )
-        count = 0
-        t_first = t_last = math.nan
-        path = 0.0
-        alpha_n = 0
-        alpha_mean = math.nan
-        alpha_m2 = 0.0  # sum of squared deviations from the mean (Chan et al.'s combination)
-        changes = 0
-        theta_sum = 0.0
-        theta_n = 0
-        prev_p: np.ndarray | None = None
-        prev_alpha = math.nan
-        first_alpha_seen = False
+        measures = TrialMeasures()
         with self.engine.connect() as conn:
             result = conn.execution_options(stream_results=True, yield_per=self.chunk_rows).execute(
                 stmt
             )
             for chunk in result.partitions():
                 a = np.array(chunk, dtype=float)  # None -> nan
-                n = a.shape[0]
-                if n == 0:
-                    continue
-                t, alpha, theta, p = a[:, 0], a[:, 1], a[:, 2], a[:, 3:6]
-                if count == 0:
-                    t_first = float(t[0])
-                t_last = float(t[-1])
-                count += n
-                # Path: steps between consecutive samples, the previous chunk's last included.
-                pp = p if prev_p is None else np.vstack((prev_p, p))
-                steps = np.linalg.norm(np.diff(pp, axis=0), axis=1)
-                path += float(np.nansum(steps))
-                prev_p = p[-1:]
-                # Alpha changes: compare with the previous sample (the first sample has none).
-                al = alpha if not first_alpha_seen else np.concatenate(([prev_alpha], alpha))
-                prev = al[:-1]
-                cur = al[1:]
-                both_nan = np.isnan(prev) & np.isnan(cur)
-                changes += int(np.count_nonzero((prev != cur) & ~both_nan))
-                first_alpha_seen = True
-                prev_alpha = float(alpha[-1])
-                good = alpha[~np.isnan(alpha)]
-                if good.size:
-                    nb = int(good.size)
-                    mb = float(good.mean())
-                    m2b = float(np.dot(good - mb, good - mb))
-                    if alpha_n == 0:
-                        alpha_mean, alpha_m2 = mb, m2b
-                    else:
-                        delta = mb - alpha_mean
-                        tot = alpha_n + nb
-                        alpha_mean += delta * nb / tot
-                        alpha_m2 += m2b + delta * delta * alpha_n * nb / tot
-                    alpha_n += nb
-                ok_t = ~np.isnan(theta)
-                theta_n += int(ok_t.sum())
-                theta_sum += float(theta[ok_t].sum())
-        alpha_std = math.sqrt(alpha_m2 / alpha_n) if alpha_n else math.nan
-        return TrialMetrics(
-            samples_count=count,
-            duration_s=_f(t_last - t_first) if count else None,
-            path_length_m=path if count else None,
-            alpha_mean=_f(alpha_mean),
-            alpha_std=_f(alpha_std),
-            alpha_changes=changes,
-            theta_d_mean_rad=_f(theta_sum / theta_n) if theta_n else None,
-        )
+                if a.shape[0]:
+                    measures.add(a[:, 0], a[:, 1], a[:, 2], a[:, 3:6], a[:, 6])
+        return measures.result()
 
     # -- events ------------------------------------------------------------------------
 

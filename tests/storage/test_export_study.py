@@ -385,6 +385,14 @@ def test_trials_keep_the_old_columns_first_and_add_the_study_ones(exported):
         "data_collection",
         "attempt",
         "success_confirmed",
+        # the measures of migration 0004
+        "alpha_start",
+        "alpha_min",
+        "alpha_max",
+        "alpha_final",
+        "alpha_perceptible_change",
+        "path_length_to_grasp_m",
+        "grasp_success_first_close",
     }
     rows = {int(r["id"]): r for r in _read(out / "trials.csv")}
     assert list(rows) == sorted(rows) and len(rows) == len(study.trials)

@@ -25,7 +25,7 @@ HEAD = ScriptDirectory.from_config(alembic_config()).get_current_head()
 
 
 def test_there_is_one_head_and_it_is_the_study_revision():
-    assert HEAD == "0002"
+    assert HEAD == "0004"
 
 
 def test_upgrade_from_empty_to_head_gives_the_models_schema(db_url):
@@ -168,5 +168,69 @@ def test_upgrade_from_0001_keeps_every_trial_sample_and_event(db_url):
             assert "fk_trials_session_id" in fks
             if conn.dialect.name == "sqlite":
                 assert conn.exec_driver_sql("PRAGMA foreign_keys").scalar_one() == 1
+    finally:
+        engine.dispose()
+
+
+def test_upgrade_from_0002_fills_the_new_measures_from_the_samples(db_url):
+    """0004 fills old trials from their samples: changes recounted, a constant alpha exact."""
+    upgrade(db_url, "0002")
+    engine = make_engine(db_url)
+    trial = (
+        "INSERT INTO trials (id, task, goal, alpha_mode, alpha_initial, control_rate_hz, robot, "
+        "settings, started_at, status, alpha_changes, alpha_mean, alpha_std) VALUES "
+        "(:id, 'cylinder', 'near', 'dial', 0.5, 500, 'twin', '{}', '2026-01-01 00:00:00', 'ok', "
+        ":changes, :mean, :std)"
+    )
+    sample = (
+        "INSERT INTO samples (trial_id, tick, t, alpha, p_tcp_x, p_tcp_y, p_tcp_z, grasp_button, "
+        "grasp_phase, stale_input, speed_limited, workspace_limited, goal_limited, estop) VALUES "
+        "(:trial, :tick, :t, :alpha, :x, 0, 0, false, :phase, false, false, false, false, false)"
+    )
+    try:
+        with engine.begin() as conn:
+            # Trial 1: six changed ticks in a row (one change), a grasp after 0.3 m.
+            conn.execute(text(trial), {"id": 1, "changes": 6, "mean": 0.6, "std": 0.1})
+            # Trial 2: a constant alpha whose stored std was a rounding residue.
+            conn.execute(
+                text(trial), {"id": 2, "changes": 0, "mean": 0.30000000000000004, "std": 1e-16}
+            )
+            # Trial 3: no samples.
+            conn.execute(text(trial), {"id": 3, "changes": None, "mean": None, "std": None})
+            rows = [
+                (
+                    1,
+                    k,
+                    k * 0.002,
+                    0.5 + 0.05 * k if k < 7 else 0.8,
+                    k * 0.1 if k < 4 else 0.35,
+                    "idle" if k < 4 else "approach",
+                )
+                for k in range(8)
+            ] + [(2, k, k * 0.002, 0.3, 0.0, "idle") for k in range(4)]
+            for tid, tick, t, alpha, x, phase in rows:
+                conn.execute(
+                    text(sample),
+                    {"trial": tid, "tick": tick, "t": t, "alpha": alpha, "x": x, "phase": phase},
+                )
+        upgrade(engine)
+        assert current_revision(engine) == HEAD
+        cols = (
+            "alpha_changes, alpha_mean, alpha_std, alpha_start, alpha_min, alpha_max, "
+            "alpha_final, alpha_perceptible_change, path_length_to_grasp_m, "
+            "grasp_success_first_close"
+        )
+        with engine.connect() as conn:
+            got = {
+                r[0]: r[1:]
+                for r in conn.execute(text(f"SELECT id, {cols} FROM trials ORDER BY id"))
+            }
+        one = got[1]
+        assert one[0] == 1 and one[3:7] == (0.5, 0.5, 0.8, 0.8)
+        assert bool(one[7]) is True and one[8] == pytest.approx(0.3, abs=1e-12)
+        assert one[9] is None  # the samples cannot tell the first-closing verdict
+        two = got[2]
+        assert two[:3] == (0, 0.3, 0.0) and bool(two[7]) is False
+        assert got[3] == (None,) * 10
     finally:
         engine.dispose()
