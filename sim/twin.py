@@ -51,7 +51,10 @@ class GraspConfig:
     ``close_timeout_s``. Lift: servo ``tasks.LIFT_HEIGHT_M`` up at up to
     ``lift_speed_m_s``, then hold ``hold_s``. Success: each finger pad presses on the
     object with a total normal force of at least ``min_pad_force_n`` and the object
-    rose by at least ``min_object_rise_fraction`` of the TCP's rise.
+    rose by at least ``min_object_rise_fraction`` of the TCP's rise. The paper's
+    criterion, the object inside the gripper after its first closing, is judged
+    when the close ends: each pad presses on the object with at least
+    ``min_pad_force_n``.
     """
 
     approach_speed_m_s: float = 0.06
@@ -174,6 +177,7 @@ class Twin:
         self._grasp_target = np.zeros(3)
         self._grasp_phase = GraspPhase.IDLE
         self._grasp_succeeded: bool | None = None
+        self._grasp_first_close: bool | None = None
         self._phase_start_time = 0.0
         self._hold_start_time: float | None = None
         self._object_z_at_close = 0.0
@@ -226,6 +230,7 @@ class Twin:
         self.task, self.goal = task, goal
         self._grasp_phase = GraspPhase.IDLE
         self._grasp_succeeded = None
+        self._grasp_first_close = None
         self._hold_start_time = None
         _log.debug("twin reset: task=%s goal=%s object at (%.3f, %.3f)", task, goal, x, y)
 
@@ -309,6 +314,12 @@ class Twin:
     def grasp_succeeded(self) -> bool | None:
         """The grasp verdict: None until the grasp action has finished."""
         return self._grasp_succeeded
+
+    @property
+    def grasp_first_close(self) -> bool | None:
+        """The paper's verdict: the object was inside the gripper (both pads pressing on it)
+        when its first closing ended; None until the gripper has closed since the reset."""
+        return self._grasp_first_close
 
     def pad_forces(self) -> tuple[float, float]:
         """Total normal force (N) of the (left, right) finger pads on the object, now.
@@ -460,6 +471,7 @@ class Twin:
             if (elapsed >= cfg.close_min_s and still) or elapsed >= cfg.close_timeout_s:
                 self._object_z_at_close = float(d.xpos[s.object_body][2])
                 self._tcp_z_at_close = float(s.tcp_xpos[2])
+                self._grasp_first_close = bool(min(self.pad_forces()) >= cfg.min_pad_force_n)
                 self._grasp_target[2] += tasks.LIFT_HEIGHT_M
                 self._enter(GraspPhase.LIFT)
         elif phase is GraspPhase.LIFT:

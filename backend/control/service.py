@@ -38,7 +38,7 @@ from backend.control.sample import Sample
 from backend.inputs.hub import InputHub
 from backend.inputs.scripted import DialPolicy, ParticipantProfile, ScriptedParticipant
 from backend.inputs.state import InputSource, InputState
-from backend.robots.base import Robot
+from backend.robots.base import Robot, RobotError
 from backend.stats import percentiles
 from backend.storage.recorder import NullRecorder, Recorder
 from sim.tasks import TASK_NAMES, goal_names, goal_position
@@ -81,7 +81,14 @@ class TrialStore(Protocol):
         """Record an event (must not block: the control thread calls it)."""
         ...
 
-    def finish_trial(self, trial_id: int, status: str, grasp_success: bool | None) -> None:
+    def finish_trial(
+        self,
+        trial_id: int,
+        status: str,
+        grasp_success: bool | None,
+        *,
+        grasp_success_first_close: bool | None = None,
+    ) -> None:
         """Wait for the trial's samples to be committed, then close it with its metrics."""
         ...
 
@@ -187,7 +194,7 @@ class ControlService:
         self._intents: queue.SimpleQueue[tuple[Callable[[], Any], Future[Any]]] = (
             queue.SimpleQueue()
         )
-        self._finishing: queue.SimpleQueue[tuple[int, str, bool | None] | None] = (
+        self._finishing: queue.SimpleQueue[tuple[int, str, bool | None, bool | None] | None] = (
             queue.SimpleQueue()
         )
         self._trial: _RunningTrial | None = None
@@ -460,8 +467,16 @@ class ControlService:
             t=self.clock.now(),
             detail={"status": status, "grasp_success": grasp_success},
         )
-        self._finishing.put((trial.trial_id, status, grasp_success))
+        self._finishing.put((trial.trial_id, status, grasp_success, self._first_close_verdict()))
         return trial.trial_id
+
+    def _first_close_verdict(self) -> bool | None:
+        """The robot's verdict after the gripper's first closing (None: unknown)."""
+        try:
+            return self.robot.read_state().grasp_first_close
+        except RobotError:
+            log.exception("could not read the first-closing verdict; it stays unknown")
+            return None
 
     def _on_tick(self, s: Sample) -> None:
         for listener in self._tick_listeners:  # a snapshot: the list is replaced, not mutated
@@ -530,9 +545,11 @@ class ControlService:
             item = self._finishing.get()
             if item is None:
                 return
-            trial_id, status, grasp_success = item
+            trial_id, status, grasp_success, first_close = item
             try:
-                self.store.finish_trial(trial_id, status, grasp_success)
+                self.store.finish_trial(
+                    trial_id, status, grasp_success, grasp_success_first_close=first_close
+                )
                 log.info("trial %d closed: %s", trial_id, status)
             except Exception:
                 log.exception(

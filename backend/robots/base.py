@@ -37,6 +37,10 @@ class RobotState:  # not frozen: a frozen init costs 4x, at 500 Hz
     in the base frame: ``p_tcp`` (m, shape (3,)), ``quat_tcp`` (w, x, y, z, shape
     (4,)); ``q`` (rad, shape (7,)) and ``dq`` (rad/s, shape (7,)) are the arm's
     joints; ``gripper_opening`` is the distance between the finger pads (m).
+    ``grasp_succeeded`` is the driver's verdict when the grasp action ends (the
+    twin: held and rose); ``grasp_first_close`` the paper's, whether the object was
+    inside the gripper after its first closing (None until the gripper closed, or
+    when the driver cannot tell).
     """
 
     t: float
@@ -47,6 +51,7 @@ class RobotState:  # not frozen: a frozen init costs 4x, at 500 Hz
     gripper_opening: float
     grasp_phase: GraspPhase
     grasp_succeeded: bool | None
+    grasp_first_close: bool | None = None
 
 
 class Robot(ABC):

@@ -50,7 +50,15 @@ class TwinRobot(Robot):
         twin = self.twin
         t, p_tcp, quat_tcp, q, dq, opening = twin.read_all()
         return RobotState(
-            t, p_tcp, quat_tcp, q, dq, opening, twin.grasp_phase, twin.grasp_succeeded
+            t,
+            p_tcp,
+            quat_tcp,
+            q,
+            dq,
+            opening,
+            twin.grasp_phase,
+            twin.grasp_succeeded,
+            twin.grasp_first_close,
         )
 
     def _command_velocity(self, v_ee_base: FloatArray, dt: float) -> FloatArray:

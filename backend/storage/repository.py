@@ -123,12 +123,16 @@ class Repository:
         status: str,
         grasp_success: bool | None = None,
         *,
+        grasp_success_first_close: bool | None = None,
         ended_at: dt.datetime | None = None,
     ) -> Trial:
         """Set the outcome and the metrics of trial ``trial_id`` from its committed samples.
 
-        ``status`` is ``'ok'``, ``'aborted'`` or ``'interrupted'``; ``ended_at``
-        (UTC) defaults to now. Finishing a finished trial again recomputes it.
+        ``status`` is ``'ok'``, ``'aborted'`` or ``'interrupted'``; ``grasp_success``
+        the robot's verdict (the twin: held and rose) and ``grasp_success_first_close``
+        the paper's (the object inside the gripper after its first closing), None
+        when there is none; ``ended_at`` (UTC) defaults to now. Finishing a finished
+        trial again recomputes it.
         """
         if status not in FINAL_STATUSES:
             raise ValueError(f"status must be one of {FINAL_STATUSES}, got {status!r}")
@@ -142,6 +146,7 @@ class Repository:
                 .values(
                     status=status,
                     grasp_success=grasp_success,
+                    grasp_success_first_close=grasp_success_first_close,
                     ended_at=_aware(ended_at),
                     **metrics.as_columns(),
                 )

@@ -161,8 +161,19 @@ class DatabaseTrialStore:
         else:
             self.writer.add_event(kind, detail, trial_id=trial_id, t=t, at=at)
 
-    def finish_trial(self, trial_id: int, status: str, grasp_success: bool | None) -> None:
+    def finish_trial(
+        self,
+        trial_id: int,
+        status: str,
+        grasp_success: bool | None,
+        *,
+        grasp_success_first_close: bool | None = None,
+    ) -> None:
         """Wait for the trial's samples to be committed, then store its outcome and metrics.
+
+        ``grasp_success`` is the robot's verdict (the twin: held and rose),
+        ``grasp_success_first_close`` the paper's (inside the gripper after its
+        first closing); None when there is none.
 
         If the writer cannot commit within ``flush_timeout_s`` the metrics are
         computed from what was committed, and a warning says so.
@@ -173,7 +184,9 @@ class DatabaseTrialStore:
                 trial_id,
                 self.flush_timeout_s,
             )
-        self.repo.finish_trial(trial_id, status, grasp_success)
+        self.repo.finish_trial(
+            trial_id, status, grasp_success, grasp_success_first_close=grasp_success_first_close
+        )
 
     # -- what the API and the CLI call ---------------------------------------------------
 

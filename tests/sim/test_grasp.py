@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from sim import scene, tasks
-from sim.twin import GraspPhase, Twin
+from sim.twin import GraspConfig, GraspPhase, Twin
 
 from ._helpers import drive_to, run_grasp
 
@@ -106,3 +106,35 @@ def test_grasp_in_empty_air_fails(twin: Twin) -> None:
     twin.reset("tomato_paste", "default")
     assert twin.grasp_phase is GraspPhase.IDLE and twin.grasp_succeeded is None
     assert twin.gripper_opening() == pytest.approx(0.085, abs=0.002)
+
+
+def test_the_first_closing_verdict_is_judged_when_the_gripper_has_closed(twin: Twin) -> None:
+    twin.reset("cylinder", "near")
+    drive_to(twin, tasks.goal_position("cylinder", "near"), dt=0.01)
+    assert twin.grasp_first_close is None
+    assert twin.start_grasp()
+    while twin.grasp_phase is not GraspPhase.LIFT:
+        assert twin.grasp_first_close is None  # not closed yet
+        twin.step(np.zeros(3), 0.01)
+    assert twin.grasp_first_close is True
+    while twin.grasp_phase.running:
+        twin.step(np.zeros(3), 0.01)
+    assert twin.grasp_succeeded is True and twin.grasp_first_close is True
+    twin.reset("cylinder", "near")
+    assert twin.grasp_first_close is None
+
+
+def test_closing_on_empty_air_is_no_first_closing_success(twin: Twin) -> None:
+    twin.reset("tomato_paste", "default")  # object far ahead of the start pose
+    run_grasp(twin)
+    assert twin.grasp_first_close is False and twin.grasp_succeeded is False
+
+
+def test_the_two_verdicts_are_judged_apart() -> None:
+    # An object that cannot rise enough for "held and rose" is still inside the gripper
+    # after its first closing: the paper's criterion and the twin's disagree.
+    twin = Twin(grasp_config=GraspConfig(min_object_rise_fraction=1.5))
+    twin.reset("cylinder", "near")
+    drive_to(twin, tasks.goal_position("cylinder", "near"), dt=0.01)
+    run_grasp(twin)
+    assert twin.grasp_first_close is True and twin.grasp_succeeded is False
