@@ -33,6 +33,7 @@ from backend.api.access import websocket_allowed
 from backend.inputs.hub import NotDriverError
 from backend.inputs.state import InvalidInputError
 from backend.runtime import Runtime
+from backend.vocabulary import EventKind
 
 log = logging.getLogger(__name__)
 
@@ -62,7 +63,7 @@ class _Rejections:
     def flush(self) -> None:
         if self.pending:
             self.runtime.service.store.add_event(
-                "input_rejected",
+                EventKind.INPUT_REJECTED,
                 trial_id=self.runtime.service.current_trial_id,
                 t=self.runtime.service.clock.now(),
                 detail={"client": self.client, "count": self.pending, "error": self.last_error},

@@ -41,15 +41,18 @@ from backend.inputs.state import InputSource, InputState
 from backend.robots.base import Robot, RobotError
 from backend.stats import percentiles
 from backend.storage.recorder import NullRecorder, Recorder
+from backend.vocabulary import AlphaMode, EventKind, GraspPhase
+from backend.vocabulary import TrialStatus as TrialStatusValue
 from sim.tasks import TASK_NAMES, goal_names, goal_position
 
 log = logging.getLogger(__name__)
 
-AlphaMode = Literal["fixed", "dial"]
 #: Live figures hidden from a blind experimenter: alpha, and what it could be read from
 #: (the blend a_out of a_user and a_robot, and their angle theta_d).
 BLINDED_LIVE_FIELDS = ("alpha", "a_user", "a_robot", "a_out", "theta_d_rad")
 TrialStatus = Literal["ok", "aborted", "interrupted"]
+#: Grasp phases that end the grasp action (and with it the trial), as the samples hold them.
+_FINISHED_PHASES: frozenset[str] = frozenset(str(p) for p in GraspPhase if p.finished)
 
 
 class ServiceError(RuntimeError):
@@ -104,7 +107,7 @@ class TrialSpec:
 
     task: str
     goal: str
-    alpha_mode: AlphaMode = "dial"
+    alpha_mode: str = AlphaMode.DIAL  # an AlphaMode
     #: The fixed alpha, or where the dial starts.
     alpha: float = 0.5
     show_alpha: bool = True
@@ -118,8 +121,10 @@ class TrialSpec:
                 f"task {self.task!r} has no goal {self.goal!r}; "
                 f"known: {', '.join(goal_names(self.task))}"
             )
-        if self.alpha_mode not in ("fixed", "dial"):
-            raise ServiceError(f"alpha_mode must be 'fixed' or 'dial', got {self.alpha_mode!r}")
+        if self.alpha_mode not in tuple(AlphaMode):
+            raise ServiceError(
+                f"alpha_mode must be one of {', '.join(AlphaMode)}, got {self.alpha_mode!r}"
+            )
         if not (isinstance(self.alpha, (int, float)) and 0.0 <= self.alpha <= 1.0):
             raise ServiceError(f"alpha must be in [0, 1], got {self.alpha!r}")
         if not isinstance(self.show_alpha, bool) or not isinstance(self.blind, bool):
@@ -351,7 +356,7 @@ class ControlService:
             if self._trial is not None:
                 raise ServiceError(f"trial {self._trial.trial_id} is still running")
             self._setup_scene(spec.task, spec.goal)
-            fixed = spec.alpha if spec.alpha_mode == "fixed" else None
+            fixed = spec.alpha if spec.alpha_mode == AlphaMode.FIXED else None
             self.loop.set_alpha_mode(fixed, spec.alpha)
             self.alpha_shown, self.blind = spec.show_alpha, spec.blind
             if self.rehearsal:
@@ -362,7 +367,7 @@ class ControlService:
             self._prev = None
             self._gate.open = True
             self.store.add_event(
-                "trial_start",
+                EventKind.TRIAL_START,
                 trial_id=trial_id,
                 t=self.clock.now(),
                 detail={
@@ -401,7 +406,10 @@ class ControlService:
 
         def engage() -> None:
             self.store.add_event(
-                "estop", trial_id=self._trial_id(), t=self.clock.now(), detail={"engaged": True}
+                EventKind.ESTOP,
+                trial_id=self._trial_id(),
+                t=self.clock.now(),
+                detail={"engaged": True},
             )
             if self._trial is not None:
                 self._end_trial_now("aborted")
@@ -414,7 +422,7 @@ class ControlService:
         def release() -> None:
             self.loop.halted = False
             self.store.add_event(
-                "estop", trial_id=None, t=self.clock.now(), detail={"engaged": False}
+                EventKind.ESTOP, trial_id=None, t=self.clock.now(), detail={"engaged": False}
             )
 
         self.submit(release).result(timeout_s)
@@ -462,7 +470,7 @@ class ControlService:
         self._recorder.target = NullRecorder()
         self._trial = None
         self.store.add_event(
-            "trial_end",
+            EventKind.TRIAL_END,
             trial_id=trial.trial_id,
             t=self.clock.now(),
             detail={"status": status, "grasp_success": grasp_success},
@@ -509,30 +517,36 @@ class ControlService:
         add = self.store.add_event
         if prev is not None:
             if s.alpha != prev.alpha:
-                add("alpha_change", trial_id=tid, t=s.t, detail={"from": prev.alpha, "to": s.alpha})
+                add(
+                    EventKind.ALPHA_CHANGE,
+                    trial_id=tid,
+                    t=s.t,
+                    detail={"from": prev.alpha, "to": s.alpha},
+                )
             if s.grasp_button != prev.grasp_button:
                 add(
-                    "button",
+                    EventKind.BUTTON,
                     trial_id=tid,
                     t=s.t,
                     detail={"button": "grasp", "pressed": s.grasp_button},
                 )
             if s.stale_input != prev.stale_input:
                 add(
-                    "stale_input",
+                    EventKind.STALE_INPUT,
                     trial_id=tid,
                     t=s.t,
                     detail={"stale": s.stale_input, "input_age_s": _finite(s.input_age)},
                 )
             if s.grasp_phase != prev.grasp_phase:
-                kind = "grasp_result" if s.grasp_phase in ("succeeded", "failed") else "grasp_phase"
+                finished = s.grasp_phase in _FINISHED_PHASES
+                kind = EventKind.GRASP_RESULT if finished else EventKind.GRASP_PHASE
                 add(kind, trial_id=tid, t=s.t, detail={"phase": s.grasp_phase})
-        if s.grasp_phase in ("succeeded", "failed"):
-            self._end_trial_now("ok", s.grasp_phase == "succeeded")
+        if s.grasp_phase in _FINISHED_PHASES:
+            self._end_trial_now(TrialStatusValue.OK, s.grasp_phase == GraspPhase.SUCCEEDED)
 
     def _lease_changed(self, old: str | None, new: str | None, reason: str) -> None:
         self.store.add_event(
-            "lease_change",
+            EventKind.LEASE_CHANGE,
             trial_id=self._trial_id(),
             t=self.clock.now(),
             detail={"from": old, "to": new, "reason": reason},

@@ -26,6 +26,7 @@ Conventions, used by every table and the export codebook:
 from __future__ import annotations
 
 import datetime as dt
+from enum import StrEnum
 from typing import Any, Final
 
 from sqlalchemy import (
@@ -47,29 +48,18 @@ from sqlalchemy.dialects import postgresql
 from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
-TRIAL_STATUSES: Final = ("running", "ok", "aborted", "interrupted")
-SESSION_STATUSES: Final = ("active", "completed")
-ALPHA_MODES: Final = ("fixed", "dial")
+from backend.vocabulary import AlphaMode, EventKind, SessionStatus, TrialStatus
 
+TRIAL_STATUSES: Final = tuple(TrialStatus)
+SESSION_STATUSES: Final = tuple(SessionStatus)
+ALPHA_MODES: Final = tuple(AlphaMode)
 #: Event kinds the backend emits; ``events.kind`` is free text so new kinds need no migration.
-EVENT_KINDS: Final = (
-    "alpha_change",
-    "button",
-    "grasp_start",
-    "grasp_result",
-    "estop",
-    "stale_input",
-    "lease_change",
-    "input_rejected",
-    "trial_start",
-    "trial_end",
-    # The study runner (``session_id`` set): every step action, deviations included.
-    "session_start",
-    "step_action",
-    "deviation",
-    "tablet_paired",
-    "survey_saved",
-)
+EVENT_KINDS: Final = tuple(EventKind)
+
+
+def _in(column: str, values: type[StrEnum]) -> str:
+    """A check constraint's text: ``column`` holds one of the enum's values."""
+    return f"{column} IN ({', '.join(repr(str(v)) for v in values)})"
 
 
 class UTCDateTime(TypeDecorator[dt.datetime]):
@@ -125,10 +115,8 @@ class Trial(Base):
 
     __tablename__ = "trials"
     __table_args__ = (
-        CheckConstraint(
-            "status IN ('running', 'ok', 'aborted', 'interrupted')", name="ck_trials_status"
-        ),
-        CheckConstraint("alpha_mode IN ('fixed', 'dial')", name="ck_trials_alpha_mode"),
+        CheckConstraint(_in("status", TrialStatus), name="ck_trials_status"),
+        CheckConstraint(_in("alpha_mode", AlphaMode), name="ck_trials_alpha_mode"),
         Index("ix_trials_status", "status"),
         Index("ix_trials_started_at", "started_at"),
         Index("ix_trials_session_id", "session_id"),
@@ -322,7 +310,7 @@ class StudySession(Base):
 
     __tablename__ = "sessions"
     __table_args__ = (
-        CheckConstraint("status IN ('active', 'completed')", name="ck_sessions_status"),
+        CheckConstraint(_in("status", SessionStatus), name="ck_sessions_status"),
         Index("ix_sessions_participant_id", "participant_id"),
     )
 

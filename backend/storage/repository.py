@@ -24,7 +24,7 @@ from sqlalchemy.orm import Session
 
 from backend.storage.measures import TrialMeasures, TrialMetrics
 from backend.storage.models import ALPHA_MODES, TRIAL_STATUSES, Event, SampleRow, Trial
-from sim.grasp_phase import GraspPhase
+from backend.vocabulary import AlphaMode, EventKind, GraspPhase, TrialStatus, checked
 
 log = logging.getLogger(__name__)
 
@@ -42,7 +42,7 @@ STUDY_TRIAL_FIELDS: tuple[str, ...] = (
 )
 
 #: Statuses a finished trial may get.
-FINAL_STATUSES = tuple(s for s in TRIAL_STATUSES if s != "running")
+FINAL_STATUSES = tuple(s for s in TRIAL_STATUSES if s != TrialStatus.RUNNING)
 
 
 class TrialNotFoundError(LookupError):
@@ -103,14 +103,14 @@ class Repository:
         values = {
             "task": task,
             "goal": goal,
-            "alpha_mode": alpha_mode,
+            "alpha_mode": checked(AlphaMode, alpha_mode),
             "alpha_initial": float(alpha_initial),
             "control_rate_hz": float(control_rate_hz),
             "robot": robot,
             "settings": dict(settings or {}),
             **dict(study or {}),
             "started_at": _aware(started_at),
-            "status": "running",
+            "status": TrialStatus.RUNNING,
         }
         with self.engine.begin() as conn:
             trial_id = conn.execute(insert(Trial).values(**values).returning(Trial.id)).scalar_one()
@@ -144,7 +144,7 @@ class Repository:
                 update(Trial)
                 .where(Trial.id == trial_id)
                 .values(
-                    status=status,
+                    status=checked(TrialStatus, status),
                     grasp_success=grasp_success,
                     grasp_success_first_close=grasp_success_first_close,
                     ended_at=_aware(ended_at),
@@ -178,7 +178,7 @@ class Repository:
             ids = [
                 int(i)
                 for i in conn.scalars(
-                    select(Trial.id).where(Trial.status == "running").order_by(Trial.id)
+                    select(Trial.id).where(Trial.status == TrialStatus.RUNNING).order_by(Trial.id)
                 )
             ]
         for trial_id in ids:
@@ -186,8 +186,8 @@ class Repository:
             with self.engine.begin() as conn:
                 conn.execute(
                     update(Trial)
-                    .where(Trial.id == trial_id, Trial.status == "running")
-                    .values(status="interrupted", **metrics.as_columns())
+                    .where(Trial.id == trial_id, Trial.status == TrialStatus.RUNNING)
+                    .values(status=TrialStatus.INTERRUPTED, **metrics.as_columns())
                 )
             log.warning(
                 "trial %d was still running (crash?): marked interrupted, %d samples kept",
@@ -237,7 +237,7 @@ class Repository:
             "trial_id": trial_id,
             "at": _aware(at),
             "t": t if t is None or math.isfinite(t) else None,
-            "kind": kind,
+            "kind": checked(EventKind, kind),
             "detail": dict(detail or {}),
         }
         with self.engine.begin() as conn:

@@ -51,6 +51,7 @@ from sqlalchemy.exc import DataError, DBAPIError, IntegrityError, StatementError
 from backend.control.sample import Sample
 from backend.storage.models import SAMPLE_COLUMNS, Event, SampleRow
 from backend.storage.rows import sample_row
+from backend.vocabulary import EventKind, checked
 
 log = logging.getLogger(__name__)
 
@@ -216,6 +217,7 @@ class SampleWriter:
 
         ``at`` (UTC) defaults to now; ``t`` is the loop time (s) if the event
         came from the loop. ``detail`` is JSON (non-finite floats become null).
+        ``kind`` must be an ``EventKind`` (ValueError otherwise, nothing enqueued).
         """
         if self._closed:
             raise WriterClosedError(f"writer closed: event {kind!r}")
@@ -225,7 +227,7 @@ class SampleWriter:
             "trial_id": trial_id,
             "at": at or dt.datetime.now(dt.UTC),
             "t": t if t is None or math.isfinite(t) else None,
-            "kind": kind,
+            "kind": checked(EventKind, kind),
             "detail": detail or {},
         }
         with self._lock:

@@ -26,6 +26,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Final, Literal
 
+from backend.vocabulary import PerceptionAnswer
+
 DECLINED: Final = "declined"
 #: The label of the ``DECLINED`` option of a declinable item.
 DECLINED_LABEL: Final = "Prefer not to say"
@@ -182,7 +184,7 @@ def content_hash(data: object) -> str:
 def _choice(
     item_id: str, text: str, options: tuple[tuple[str, str], ...], *, declinable: bool
 ) -> Item:
-    opts = tuple(Option(v, lab) for v, lab in options)
+    opts = tuple(Option(str(v), lab) for v, lab in options)
     if declinable:
         opts = (*opts, Option(DECLINED, DECLINED_LABEL))
     return Item(item_id, text, "choice", opts, declinable=declinable)
@@ -258,9 +260,9 @@ PERCEPTION: Final = Instrument(
             "more_assistance",
             "Which trial had more assistance?",
             (
-                ("first", "The first trial"),
-                ("second", "The second trial"),
-                ("equal", "They were equal"),
+                (PerceptionAnswer.FIRST, "The first trial"),
+                (PerceptionAnswer.SECOND, "The second trial"),
+                (PerceptionAnswer.EQUAL, "They were equal"),
             ),
             declinable=False,
         ),

@@ -41,6 +41,8 @@ from typing import Any, Final, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from backend.vocabulary import AlphaMode, PerceptionAnswer, StudyPhase
+
 GENERATOR: Final = "soalab.paper_protocol"
 PLAN_VERSION: Final = 1
 
@@ -57,23 +59,17 @@ CONDITIONS: Final[tuple[tuple[str, str], ...]] = (
     ("golf_ball", "far"),
 )
 #: Phases in protocol order, with the title the panel shows.
-PHASES: Final[dict[str, str]] = {
-    "demographics": "Demographics",
-    "teleop_training": "Teleoperation training",
-    "assist_training": "Assistive system training",
-    "perception": "Assistance perception test",
-    "final_training": "Final training",
-    "preference": "Assistance preference study",
+PHASES: Final[dict[StudyPhase, str]] = {
+    StudyPhase.DEMOGRAPHICS: "Demographics",
+    StudyPhase.TELEOP_TRAINING: "Teleoperation training",
+    StudyPhase.ASSIST_TRAINING: "Assistive system training",
+    StudyPhase.PERCEPTION: "Assistance perception test",
+    StudyPhase.FINAL_TRAINING: "Final training",
+    StudyPhase.PREFERENCE: "Assistance preference study",
 }
+assert tuple(PHASES) == tuple(StudyPhase)
 
-Phase = Literal[
-    "demographics",
-    "teleop_training",
-    "assist_training",
-    "perception",
-    "final_training",
-    "preference",
-]
+Phase = StudyPhase
 StepKind = Literal["instruction", "trial", "survey"]
 
 
@@ -97,7 +93,7 @@ class Step(BaseModel):
     # Trial steps.
     task: str | None = None
     goal: str | None = None
-    alpha_mode: Literal["fixed", "dial"] | None = None
+    alpha_mode: AlphaMode | None = None
     alpha: float | None = Field(None, description="the fixed alpha, or where the dial starts")
     show_alpha: bool = Field(True, description="is alpha shown on the participant's display")
     repeatable: bool = Field(False, description="the experimenter may repeat this trial")
@@ -125,13 +121,13 @@ class PerceptionRound(BaseModel):
     sign: int
 
     @property
-    def correct_answer(self) -> str:
+    def correct_answer(self) -> PerceptionAnswer:
         """``first``, ``second`` or ``equal``: which trial had more assistance."""
         if self.alpha_first > self.alpha_second:
-            return "first"
+            return PerceptionAnswer.FIRST
         if self.alpha_first < self.alpha_second:
-            return "second"
-        return "equal"
+            return PerceptionAnswer.SECOND
+        return PerceptionAnswer.EQUAL
 
 
 class Condition(BaseModel):
@@ -337,7 +333,7 @@ def _trial(
     task: str,
     goal: str,
     *,
-    alpha_mode: Literal["fixed", "dial"],
+    alpha_mode: AlphaMode,
     alpha: float,
     show_alpha: bool,
     **extra: Any,
@@ -360,14 +356,14 @@ def _trial(
 def _demographics(steps: _Steps) -> None:
     steps.add(
         id="demographics/welcome",
-        phase="demographics",
+        phase=StudyPhase.DEMOGRAPHICS,
         kind="instruction",
         title="Welcome; pair the tablet",
         script=SCRIPTS["welcome"],
     )
     steps.add(
         id="demographics/survey",
-        phase="demographics",
+        phase=StudyPhase.DEMOGRAPHICS,
         kind="survey",
         title="Demographics questionnaire (tablet)",
         instruments=("demographics",),
@@ -377,7 +373,7 @@ def _demographics(steps: _Steps) -> None:
 def _teleop_training(steps: _Steps) -> None:
     steps.add(
         id="teleop_training/intro",
-        phase="teleop_training",
+        phase=StudyPhase.TELEOP_TRAINING,
         kind="instruction",
         title="Introduce the arm and the joystick",
         script=SCRIPTS["teleop_intro"],
@@ -386,10 +382,10 @@ def _teleop_training(steps: _Steps) -> None:
         _trial(
             steps,
             f"teleop_training/{task}",
-            "teleop_training",
+            StudyPhase.TELEOP_TRAINING,
             task,
             "default",
-            alpha_mode="fixed",
+            alpha_mode=AlphaMode.FIXED,
             alpha=0.0,
             show_alpha=False,
             repeatable=True,
@@ -398,10 +394,10 @@ def _teleop_training(steps: _Steps) -> None:
         _trial(
             steps,
             f"teleop_training/{task}",
-            "teleop_training",
+            StudyPhase.TELEOP_TRAINING,
             task,
             "near",
-            alpha_mode="fixed",
+            alpha_mode=AlphaMode.FIXED,
             alpha=0.0,
             show_alpha=False,
         )
@@ -410,7 +406,7 @@ def _teleop_training(steps: _Steps) -> None:
 def _assist_training(steps: _Steps) -> None:
     steps.add(
         id="assist_training/intro",
-        phase="assist_training",
+        phase=StudyPhase.ASSIST_TRAINING,
         kind="instruction",
         title="Explain alpha and the dial (show the diagram)",
         script=SCRIPTS["assist_intro"],
@@ -420,10 +416,10 @@ def _assist_training(steps: _Steps) -> None:
             _trial(
                 steps,
                 f"assist_training/{task}-{goal}",
-                "assist_training",
+                StudyPhase.ASSIST_TRAINING,
                 task,
                 goal,
-                alpha_mode="dial",
+                alpha_mode=AlphaMode.DIAL,
                 alpha=DIAL_START,
                 show_alpha=True,
             )
@@ -432,7 +428,7 @@ def _assist_training(steps: _Steps) -> None:
 def _perception(steps: _Steps, rounds: Sequence[PerceptionRound]) -> None:
     steps.add(
         id="perception/intro",
-        phase="perception",
+        phase=StudyPhase.PERCEPTION,
         kind="instruction",
         title="Introduce the perception test (dial off)",
         script=SCRIPTS["perception_intro"],
@@ -442,10 +438,10 @@ def _perception(steps: _Steps, rounds: Sequence[PerceptionRound]) -> None:
             _trial(
                 steps,
                 f"perception/round-{r.round}/trial-{position}",
-                "perception",
+                StudyPhase.PERCEPTION,
                 "tomato_paste",
                 "default",
-                alpha_mode="fixed",
+                alpha_mode=AlphaMode.FIXED,
                 alpha=alpha,
                 show_alpha=False,
                 round=r.round,
@@ -454,7 +450,7 @@ def _perception(steps: _Steps, rounds: Sequence[PerceptionRound]) -> None:
             )
         steps.add(
             id=f"perception/round-{r.round}/survey",
-            phase="perception",
+            phase=StudyPhase.PERCEPTION,
             kind="survey",
             title=f"Round {r.round}: comparison and sense of agency (tablet)",
             instruments=("perception", "soa"),
@@ -467,7 +463,7 @@ def _perception(steps: _Steps, rounds: Sequence[PerceptionRound]) -> None:
 def _final_training(steps: _Steps, conditions: Sequence[Condition]) -> None:
     steps.add(
         id="final_training/intro",
-        phase="final_training",
+        phase=StudyPhase.FINAL_TRAINING,
         kind="instruction",
         title="Introduce the final training (dial on)",
         script=SCRIPTS["final_training_intro"],
@@ -476,10 +472,10 @@ def _final_training(steps: _Steps, conditions: Sequence[Condition]) -> None:
         _trial(
             steps,
             f"final_training/{i}",
-            "final_training",
+            StudyPhase.FINAL_TRAINING,
             c.task,
             c.goal,
-            alpha_mode="dial",
+            alpha_mode=AlphaMode.DIAL,
             alpha=DIAL_START,
             show_alpha=True,
         )
@@ -488,7 +484,7 @@ def _final_training(steps: _Steps, conditions: Sequence[Condition]) -> None:
 def _preference(steps: _Steps, conditions: Sequence[Condition]) -> None:
     steps.add(
         id="preference/intro",
-        phase="preference",
+        phase=StudyPhase.PREFERENCE,
         kind="instruction",
         title="Introduce the recorded trials",
         script=SCRIPTS["preference_intro"],
@@ -497,10 +493,10 @@ def _preference(steps: _Steps, conditions: Sequence[Condition]) -> None:
         _trial(
             steps,
             f"preference/{i}",
-            "preference",
+            StudyPhase.PREFERENCE,
             c.task,
             c.goal,
-            alpha_mode="dial",
+            alpha_mode=AlphaMode.DIAL,
             alpha=DIAL_START,
             show_alpha=True,
             data_collection=True,

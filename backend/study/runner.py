@@ -27,20 +27,13 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any, Final, Literal
+from typing import Any, Final
 
 from backend.study.plan import Plan, Step
+from backend.vocabulary import EventKind, SessionStage
 
-Stage = Literal["ready", "running", "review", "confirmed", "interrupted", "awaiting_tablet", "done"]
-STAGES: Final[tuple[str, ...]] = (
-    "ready",
-    "running",
-    "review",
-    "confirmed",
-    "interrupted",
-    "awaiting_tablet",
-    "done",
-)
+Stage = SessionStage
+STAGES: Final[tuple[str, ...]] = tuple(SessionStage)
 #: What the experimenter can ask for (the panel's buttons).
 EXPERIMENTER_ACTIONS: Final[tuple[str, ...]] = (
     "continue",
@@ -72,7 +65,7 @@ class SessionState:
     """Where a session stands; what the database stores in ``sessions``."""
 
     step_index: int = 0
-    stage: Stage = "ready"
+    stage: Stage = SessionStage.READY
     attempt: int = 1
     trial_id: int | None = None
     proposed_success: bool | None = None
@@ -139,9 +132,11 @@ def _enter(plan: Plan, state: SessionState, index: int) -> SessionState:
         state, step_index=index, attempt=1, trial_id=None, proposed_success=None
     )
     if index >= len(plan.steps):
-        return dataclasses.replace(base, step_index=len(plan.steps), stage="done")
+        return dataclasses.replace(base, step_index=len(plan.steps), stage=SessionStage.DONE)
     kind = plan.steps[index].kind
-    return dataclasses.replace(base, stage="awaiting_tablet" if kind == "survey" else "ready")
+    return dataclasses.replace(
+        base, stage=SessionStage.AWAITING_TABLET if kind == "survey" else SessionStage.READY
+    )
 
 
 def allowed_actions(plan: Plan, state: SessionState) -> list[str]:
@@ -188,15 +183,17 @@ def apply(plan: Plan, state: SessionState, action: Action) -> Transition:  # noq
             raise TransitionError("the session is paused; resume it before starting a trial")
         if action.trial_id is None:
             raise TransitionError("trial_started needs the trial's id")
-        new = dataclasses.replace(state, stage="running", trial_id=action.trial_id)
+        new = dataclasses.replace(state, stage=SessionStage.RUNNING, trial_id=action.trial_id)
         return _go(state, new, action, step)
     if name == "trial_ended":
         if state.stage != "running" or action.trial_id != state.trial_id:
             raise TransitionError(f"trial {action.trial_id} is not the one running {where}")
         if action.status == "ok":
-            new = dataclasses.replace(state, stage="review", proposed_success=action.grasp_success)
+            new = dataclasses.replace(
+                state, stage=SessionStage.REVIEW, proposed_success=action.grasp_success
+            )
         else:
-            new = dataclasses.replace(state, stage="interrupted", proposed_success=None)
+            new = dataclasses.replace(state, stage=SessionStage.INTERRUPTED, proposed_success=None)
         return _go(state, new, action, step)
     if name == "survey_completed":
         if state.stage != "awaiting_tablet":
@@ -240,7 +237,7 @@ def apply(plan: Plan, state: SessionState, action: Action) -> Transition:  # noq
         assert state.trial_id is not None
         corrected = state.proposed_success is not None and action.success != state.proposed_success
         if step.repeatable:
-            new = dataclasses.replace(state, stage="confirmed")
+            new = dataclasses.replace(state, stage=SessionStage.CONFIRMED)
         else:
             new = _enter(plan, state, state.step_index + 1)
         t = _go(state, new, action, step, deviation="correction" if corrected else None)
@@ -251,7 +248,11 @@ def apply(plan: Plan, state: SessionState, action: Action) -> Transition:  # noq
                 f"cannot repeat {where}: only a confirmed training trial can be repeated"
             )
         new = dataclasses.replace(
-            state, stage="ready", attempt=state.attempt + 1, trial_id=None, proposed_success=None
+            state,
+            stage=SessionStage.READY,
+            attempt=state.attempt + 1,
+            trial_id=None,
+            proposed_success=None,
         )
         return _go(state, new, action, step, deviation="repeat")
     if name == "rerun":
@@ -260,7 +261,11 @@ def apply(plan: Plan, state: SessionState, action: Action) -> Transition:  # noq
                 f"cannot re-run {where}: only an interrupted or unconfirmed trial can be re-run"
             )
         new = dataclasses.replace(
-            state, stage="ready", attempt=state.attempt + 1, trial_id=None, proposed_success=None
+            state,
+            stage=SessionStage.READY,
+            attempt=state.attempt + 1,
+            trial_id=None,
+            proposed_success=None,
         )
         return _go(state, new, action, step, deviation="rerun")
     raise AssertionError(name)  # pragma: no cover - every action is handled above
@@ -341,7 +346,7 @@ def _go(
     if action.name == "confirm":
         detail["success"] = action.success
         detail["proposed_success"] = old.proposed_success
-    records = [Record("step_action", detail)]
+    records = [Record(EventKind.STEP_ACTION, detail)]
     if deviation is not None:
-        records.append(Record("deviation", {**detail, "deviation": deviation}))
+        records.append(Record(EventKind.DEVIATION, {**detail, "deviation": deviation}))
     return Transition(new, tuple(records))

@@ -44,6 +44,7 @@ from backend.study.store import (
     StudyStore,
     answers_by_instrument,
 )
+from backend.vocabulary import EventKind
 
 log = logging.getLogger(__name__)
 
@@ -248,7 +249,7 @@ class StudyService:
             plan = load_plan(participant["plan"])
             state = runner.initial_state(plan)
             record = runner.Record(
-                "session_start",
+                EventKind.SESSION_START,
                 {"participant": participant["code"], "plan_version": plan.plan_version},
             )
             sid = self.store.add_session(participant_id, state, [record])
@@ -291,7 +292,7 @@ class StudyService:
             actions.insert(0, "stop_trial")
         skipped = {
             e["detail"].get("step")
-            for e in self.store.events(session_id, limit=10_000, kind="deviation")
+            for e in self.store.events(session_id, limit=10_000, kind=EventKind.DEVIATION)
             if e["detail"].get("deviation") == "skip"
         }
         outline = [
@@ -512,7 +513,7 @@ class StudyService:
             if row.status != "active":
                 raise ConflictError(f"session {session_id} is completed")
             record = runner.Record(
-                "tablet_paired", {"replaced": row.tablet_token_sha256 is not None}
+                EventKind.TABLET_PAIRED, {"replaced": row.tablet_token_sha256 is not None}
             )
             self._save(row, row.state, [record], tablet_token_sha256=token_sha256(token))
             self._tablet_seen.pop(session_id, None)
@@ -623,7 +624,8 @@ class StudyService:
             ]
             about = self.store.accepted_trial(row.id, step.about_step) if step.about_step else None
             record = runner.Record(
-                "survey_saved", {"step": step.id, "instrument": instrument.id, "items": len(rows)}
+                EventKind.SURVEY_SAVED,
+                {"step": step.id, "instrument": instrument.id, "items": len(rows)},
             )
             saved = (step.id, step.round, about, rows)
             if len(pending) == 1:  # the last screen of the step: the step is done with it

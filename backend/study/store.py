@@ -27,6 +27,7 @@ from backend.storage.models import (
 )
 from backend.study.plan import Plan, load_plan
 from backend.study.runner import Record, SessionState
+from backend.vocabulary import EventKind, SessionStage, SessionStatus, checked
 
 
 def utcnow() -> dt.datetime:
@@ -133,7 +134,7 @@ class StudyStore:
                 insert(StudySession)
                 .values(
                     participant_id=participant_id,
-                    status="active",
+                    status=SessionStatus.ACTIVE,
                     revision=0,
                     started_at=now,
                     updated_at=now,
@@ -191,7 +192,7 @@ class StudyStore:
             **_state_columns(state),
             "revision": expected_revision + 1,
             "updated_at": now,
-            "status": "completed" if state.completed else "active",
+            "status": SessionStatus.COMPLETED if state.completed else SessionStatus.ACTIVE,
             # A completed session keeps the moment it was completed (the blinding switch
             # still works on it).
             "ended_at": func.coalesce(StudySession.ended_at, now) if state.completed else None,
@@ -336,7 +337,7 @@ class StudyStore:
 def _state_columns(state: SessionState) -> dict[str, Any]:
     return {
         "step_index": state.step_index,
-        "stage": state.stage,
+        "stage": checked(SessionStage, state.stage),
         "attempt": state.attempt,
         "trial_id": state.trial_id,
         "proposed_success": state.proposed_success,
@@ -360,7 +361,7 @@ def _read_session(conn: Connection, session_id: int) -> SessionRow | None:
     cols = {c: getattr(row, c) for c in SESSION_COLUMNS}
     state = SessionState(
         step_index=cols["step_index"],
-        stage=cols["stage"],
+        stage=SessionStage(cols["stage"]),
         attempt=cols["attempt"],
         trial_id=cols["trial_id"],
         proposed_success=cols["proposed_success"],
@@ -396,7 +397,7 @@ def _add_events(
             "trial_id": trial_id,
             "at": at,
             "t": None,
-            "kind": r.kind,
+            "kind": checked(EventKind, r.kind),
             "detail": dict(r.detail),
         }
         for r in records
