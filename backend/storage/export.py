@@ -53,6 +53,7 @@ route each database has:
 from __future__ import annotations
 
 import csv
+import dataclasses
 import datetime as dt
 import json
 import logging
@@ -63,14 +64,16 @@ import threading
 import time
 import urllib.parse
 from collections import deque
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final
 
 from sqlalchemy import (
+    JSON,
     Boolean,
+    Column,
     Connection,
     Double,
     Engine,
@@ -84,10 +87,8 @@ from sqlalchemy import (
 )
 
 from backend.storage.db import json_dumps
-from backend.storage.measures import CHANGE_PAUSE_S, PERCEPTIBLE_RANGE
 from backend.storage.models import (
     EVENT_COLUMNS,
-    EVENT_KINDS,
     SAMPLE_COLUMNS,
     SESSION_COLUMNS,
     SURVEY_RESPONSE_COLUMNS,
@@ -98,9 +99,11 @@ from backend.storage.models import (
     StudySession,
     SurveyResponse,
     Trial,
+    UTCDateTime,
 )
 from backend.study.instruments import DEMOGRAPHICS, INSTRUMENTS, PERCEPTION
 from backend.study.plan import Plan, PlanError, load_plan
+from backend.vocabulary import PerceptionAnswer
 
 log = logging.getLogger(__name__)
 
@@ -122,104 +125,52 @@ _CONVENTIONS: Final = (
 
 @dataclass(frozen=True)
 class CodebookEntry:
-    """One column of one exported file."""
+    """One column of one exported file.
+
+    ``values`` lists every value a categorical column may hold (its vocabulary);
+    empty for the others.
+    """
 
     file: str
     column: str
     type: str
     unit: str
     meaning: str
+    values: tuple[str, ...] = ()
 
 
-def _e(file: str, column: str, type_: str, unit: str, meaning: str) -> CodebookEntry:
-    return CodebookEntry(file, column, type_, unit, meaning)
+def _e(
+    file: str, column: str, type_: str, unit: str, meaning: str, values: Iterable[str] = ()
+) -> CodebookEntry:
+    return CodebookEntry(file, column, type_, unit, meaning, tuple(str(v) for v in values))
 
 
-_VEC_MEANING: Final = {
-    "a_user": "user's commanded TCP velocity (joystick), base frame",
-    "a_robot": "robot's autonomous TCP velocity command (toward the goal), base frame",
-    "a_out": "TCP velocity command after arbitration, goal rule and safety limits, base frame",
-    "v_sent": "TCP velocity the driver reports it actually sent, base frame",
-}
+def _column_type(col: Column[Any]) -> str:
+    """The codebook's type of a model column (from its SQL type)."""
+    t = col.type
+    if isinstance(t, UTCDateTime):
+        return "timestamp"
+    if isinstance(t, JSON):
+        return "json"
+    if isinstance(t, Boolean):
+        return "boolean"
+    if isinstance(t, Integer):  # BigInteger too
+        return "integer"
+    if isinstance(t, Double):
+        return "float"
+    if isinstance(t, String):  # Text too
+        return "string"
+    raise TypeError(f"no codebook type for column {col.name} of type {t}")  # pragma: no cover
 
 
-def _sample_codebook() -> list[CodebookEntry]:
-    f = "samples.csv"
-    out = [
-        _e(f, "trial_id", "integer", "", "trial (trials.csv id)"),
-        _e(f, "tick", "integer", "tick", "control tick index within the trial, from 0"),
-        _e(f, "t", "float", "s", "loop time of the tick (control loop clock)"),
-        _e(
-            f,
-            "alpha",
-            "float",
-            "1",
-            "arbitration weight in [0, 1]: a_out = alpha·a_robot + "
-            "(1−alpha)·a_user (directions); fixed or the participant's dial",
-        ),
-        _e(f, "joy_x", "float", "1", "joystick left/right axis in [-1, 1], right positive"),
-        _e(f, "joy_y", "float", "1", "joystick forward/back axis in [-1, 1], away positive"),
-        _e(f, "joy_twist", "float", "1", "joystick twist in [-1, 1], positive raises the TCP"),
-        _e(f, "grasp_button", "boolean", "", "grasp button held (1) at this tick"),
-        _e(
-            f,
-            "input_age",
-            "float",
-            "s",
-            "age of the input used at this tick; empty = no input received yet (infinite age)",
-        ),
-    ]
-    for vec, meaning in _VEC_MEANING.items():
-        for ax in "xyz":
-            out.append(_e(f, f"{vec}_{ax}", "float", "m/s", f"{meaning}, {ax} component"))
-    out.append(
-        _e(
-            f,
-            "theta_d",
-            "float",
-            "rad",
-            "disagreement angle between a_out and a_user, "
-            "atan2(|a_out×a_user|, a_out·a_user); empty = undefined (either is zero)",
-        )
-    )
-    for ax in "xyz":
-        out.append(_e(f, f"p_tcp_{ax}", "float", "m", f"TCP position, base frame, {ax}"))
-    for ax in "wxyz":
-        out.append(
-            _e(f, f"quat_tcp_{ax}", "float", "1", f"TCP orientation quaternion (w, x, y, z), {ax}")
-        )
-    for i in range(1, 8):
-        out.append(_e(f, f"q{i}", "float", "rad", f"arm joint {i} angle"))
-    for i in range(1, 8):
-        out.append(_e(f, f"dq{i}", "float", "rad/s", f"arm joint {i} velocity"))
-    out += [
-        _e(f, "gripper_opening", "float", "m", "distance between the gripper's finger pads"),
-        _e(
-            f,
-            "grasp_phase",
-            "string",
-            "",
-            "grasp action: idle, approach, close, lift, succeeded, failed",
-        ),
-        _e(
-            f,
-            "stale_input",
-            "boolean",
-            "",
-            "newest input older than the timeout or absent: zero command",
-        ),
-        _e(f, "speed_limited", "boolean", "", "the speed limit scaled the command down"),
-        _e(f, "workspace_limited", "boolean", "", "the workspace box removed part of the command"),
-        _e(
-            f,
-            "goal_limited",
-            "boolean",
-            "",
-            "the goal rule (slow down, stop at the goal) changed the command",
-        ),
-        _e(f, "estop", "boolean", "", "the emergency stop was engaged: zero command"),
-    ]
-    return out
+def _from_model(file: str, model: type[Any], column: str) -> CodebookEntry:
+    """A file's column exported as the model's column is: the model's ``info`` says what it is."""
+    col = model.__table__.c[column]
+    info = col.info
+    if "doc" not in info:  # pragma: no cover - a programming error, caught by the tests
+        raise AssertionError(f"{model.__name__}.{column} has no info doc for the codebook")
+    vocabulary = info.get("values")
+    return _e(file, column, _column_type(col), info.get("unit", ""), info["doc"], vocabulary or ())
 
 
 #: Columns of ``sessions`` never exported (the tablet's token, even hashed, is a credential).
@@ -266,7 +217,7 @@ FILE_COLUMNS: Final[dict[str, tuple[str, ...]]] = {
     ),
     "events.csv": EVENT_COLUMNS,
     "samples.csv": SAMPLE_COLUMNS,
-    "codebook.csv": ("file", "column", "type", "unit", "meaning"),
+    "codebook.csv": ("file", "column", "type", "unit", "meaning", "values"),
 }
 
 _CODE_MEANING: Final = "participant's pseudonymous code (participants.csv code)"
@@ -274,25 +225,18 @@ _CODE_MEANING: Final = "participant's pseudonymous code (participants.csv code)"
 
 def _participant_codebook() -> list[CodebookEntry]:
     f = "participants.csv"
-    out = [
-        _e(f, "id", "integer", "", "participant id (sessions.csv participant_id)"),
-        _e(f, "code", "string", "", "pseudonymous participant code (no name, no contact)"),
-        _e(f, "seed", "integer", "", "seed the participant's plan was drawn from"),
-        _e(f, "plan_generator", "string", "", "generator that drew the plan from the seed"),
-        _e(f, "plan_version", "integer", "", "version of the plan generator"),
-        _e(f, "created_at", "timestamp", "UTC", "enrolment time"),
-    ]
+    out = [_from_model(f, Participant, c) for c in FILE_COLUMNS[f][:6]]
     for item in DEMOGRAPHICS.items:
-        values = ", ".join(v for v in item.values)
         out.append(
             _e(
                 f,
                 item.id,
                 "string",
                 "",
-                f"demographics answer to “{item.text}”: {values} (declined = prefer not to "
-                "say); empty = not answered. From the participant's newest session with "
+                f"demographics answer to “{item.text}” (declined = prefer not to say); "
+                "empty = not answered. From the participant's newest session with "
                 "demographics answers",
+                item.values,
             )
         )
     out.append(
@@ -311,48 +255,7 @@ def _participant_codebook() -> list[CodebookEntry]:
 def _session_codebook() -> list[CodebookEntry]:
     f = "sessions.csv"
     return [
-        _e(f, "id", "integer", "", "session id: one participant's run through their plan"),
-        _e(f, "participant_id", "integer", "", "participant (participants.csv id)"),
-        _e(f, "status", "string", "", "active or completed"),
-        _e(
-            f,
-            "step_index",
-            "integer",
-            "",
-            "index of the current step in the participant's plan, from 0 (the plan's "
-            "length once completed)",
-        ),
-        _e(
-            f,
-            "stage",
-            "string",
-            "",
-            "where the current step stands: ready, running, review, confirmed, "
-            "interrupted, awaiting_tablet or done",
-        ),
-        _e(f, "attempt", "integer", "count", "run of the current step, from 1"),
-        _e(f, "trial_id", "integer", "", "the current step's newest trial; empty = none"),
-        _e(
-            f,
-            "proposed_success",
-            "boolean",
-            "",
-            "grasp success the robot reported for that trial, awaiting the experimenter's "
-            "confirmation; empty = none",
-        ),
-        _e(f, "paused", "boolean", "", "the session is paused"),
-        _e(
-            f,
-            "unblinded",
-            "boolean",
-            "",
-            "the experimenter's view shows the hidden alpha (a logged deviation)",
-        ),
-        _e(f, "revision", "integer", "count", "transitions so far"),
-        _e(f, "tablet_paired_at", "timestamp", "UTC", "tablet paired; empty = not paired"),
-        _e(f, "started_at", "timestamp", "UTC", "session start"),
-        _e(f, "updated_at", "timestamp", "UTC", "last transition"),
-        _e(f, "ended_at", "timestamp", "UTC", "session end; empty while active"),
+        *(_from_model(f, StudySession, c) for c in FILE_COLUMNS[f][:-1]),
         _e(f, "participant_code", "string", "", _CODE_MEANING),
     ]
 
@@ -360,224 +263,31 @@ def _session_codebook() -> list[CodebookEntry]:
 def _trial_codebook() -> list[CodebookEntry]:
     f = "trials.csv"
     return [
-        _e(f, "id", "integer", "", "trial id"),
-        _e(f, "task", "string", "", "task (object to grasp)"),
-        _e(f, "goal", "string", "", "goal pose name"),
-        _e(
-            f,
-            "alpha_mode",
-            "string",
-            "",
-            "alpha condition, with alpha_initial: fixed (alpha set by the protocol, "
-            "alpha_initial throughout) or dial (participant's dial, starting at alpha_initial)",
-        ),
-        _e(
-            f,
-            "alpha_initial",
-            "float",
-            "1",
-            "alpha condition, with alpha_mode: the fixed alpha, or where the dial starts; "
-            "in [0, 1]",
-        ),
-        _e(f, "control_rate_hz", "float", "Hz", "control loop rate"),
-        _e(f, "robot", "string", "", "robot driver name"),
-        _e(f, "settings", "json", "", "every setting in force for the trial"),
-        _e(
-            f,
-            "session_id",
-            "integer",
-            "",
-            "study session (sessions.csv id); empty = trial started by hand, outside a session",
-        ),
-        _e(
-            f,
-            "phase",
-            "string",
-            "",
-            "study protocol phase: demographics, teleop_training, assist_training, "
-            "perception, final_training or preference; empty outside a session",
-        ),
-        _e(
-            f,
-            "step",
-            "string",
-            "",
-            "study plan step id, e.g. perception/round-2/trial-1; empty outside a session",
-        ),
-        _e(f, "started_at", "timestamp", "UTC", "wall-clock start"),
-        _e(
-            f,
-            "ended_at",
-            "timestamp",
-            "UTC",
-            "wall-clock end; empty while running or when interrupted by a crash",
-        ),
-        _e(f, "status", "string", "", "running, ok, aborted or interrupted (crash)"),
-        _e(
-            f,
-            "grasp_success",
-            "boolean",
-            "",
-            "the twin's verdict: the object was held by both finger pads and rose with the "
-            "lift (1), not (0); empty = no grasp verdict. The study's verdict is "
-            "success_confirmed; the paper's criterion is grasp_success_first_close",
-        ),
-        _e(f, "duration_s", "float", "s", "loop time from the first to the last sample"),
-        _e(
-            f,
-            "path_length_m",
-            "float",
-            "m",
-            "TCP path length of the whole trial: sum of |Δp_tcp| between consecutive samples, "
-            "the robot's grasp motion (approach and lift) included",
-        ),
-        _e(f, "alpha_mean", "float", "1", "mean alpha over the samples (exact when constant)"),
-        _e(
-            f,
-            "alpha_std",
-            "float",
-            "1",
-            "population standard deviation of alpha over the samples; exactly 0 when alpha "
-            "never changed",
-        ),
-        _e(
-            f,
-            "alpha_changes",
-            "integer",
-            "count",
-            "changes of alpha as a person makes them: a sample whose alpha differs from the "
-            f"previous one is a changed sample, and a run of changed samples with pauses of at "
-            f"most {CHANGE_PAUSE_S} s between them is one change",
-        ),
-        _e(
-            f,
-            "theta_d_mean_rad",
-            "float",
-            "rad",
-            "mean theta_d over the samples where it is defined (empty theta_d skipped)",
-        ),
-        _e(f, "samples_count", "integer", "count", "samples recorded"),
-        _e(f, "round", "integer", "", "perception test round, 1-5; empty outside the test"),
-        _e(
-            f,
-            "pair_position",
-            "integer",
-            "",
-            "position in the perception round's pair: 1 = first, 2 = second trial; "
-            "empty outside the test",
-        ),
-        _e(
-            f,
-            "delta",
-            "float",
-            "1",
-            "the perception round's Δ = |alpha of the first − alpha of the second trial|; "
-            "empty outside the test",
-        ),
-        _e(f, "alpha_shown", "boolean", "", "alpha was shown on the participant's display"),
-        _e(f, "data_collection", "boolean", "", "a recorded trial of the preference study"),
-        _e(
-            f,
-            "attempt",
-            "integer",
-            "count",
-            "run of this plan step, from 1 (repeats and re-runs after an interruption count up)",
-        ),
-        _e(
-            f,
-            "success_confirmed",
-            "boolean",
-            "",
-            "grasp success the experimenter accepted for the step, 1/0; empty = not "
-            "accepted (e.g. interrupted and re-run) or not a study trial",
-        ),
-        _e(f, "alpha_start", "float", "1", "alpha at the trial's start (its first sample)"),
-        _e(f, "alpha_min", "float", "1", "smallest alpha over the samples"),
-        _e(f, "alpha_max", "float", "1", "largest alpha over the samples"),
-        _e(f, "alpha_final", "float", "1", "alpha at the trial's end (its last sample)"),
-        _e(
-            f,
-            "alpha_perceptible_change",
-            "boolean",
-            "",
-            f"alpha_max − alpha_min ≥ {PERCEPTIBLE_RANGE} (the smallest Δ the paper found "
-            "perceived), 1/0",
-        ),
-        _e(
-            f,
-            "path_length_to_grasp_m",
-            "float",
-            "m",
-            "TCP path length until the grasp started (the grasp button; the robot's own "
-            "approach and lift left out): the participant's own trajectory, the length the "
-            "paper's RQ3 relates to the sense of agency. The whole path_length_m when no "
-            "grasp started",
-        ),
-        _e(
-            f,
-            "grasp_success_first_close",
-            "boolean",
-            "",
-            "the paper's criterion: the object was inside the gripper (both finger pads "
-            "pressing on it) after its first closing (1), not (0); empty = the gripper did not "
-            "close, or a trial recorded before this was measured",
-        ),
+        *(_from_model(f, Trial, c) for c in FILE_COLUMNS[f][:-1]),
         _e(f, "participant_code", "string", "", _CODE_MEANING + "; empty outside a session"),
     ]
 
 
+#: Survey columns whose vocabulary is the study's instruments (not a StrEnum: the
+#: instruments are the one definition of their ids and options).
+_SURVEY_VALUES: Final[dict[str, tuple[str, ...]]] = {
+    "instrument": tuple(INSTRUMENTS),
+    "item": tuple(dict.fromkeys(it.id for i in INSTRUMENTS.values() for it in i.items)),
+    "raw": tuple(
+        dict.fromkeys(v for i in INSTRUMENTS.values() for it in i.items for v in it.values)
+    ),
+}
+
+
 def _survey_codebook() -> list[CodebookEntry]:
     f = "survey_responses.csv"
-    items = "; ".join(f"{i.id}: {', '.join(it.id for it in i.items)}" for i in INSTRUMENTS.values())
-    return [
-        _e(f, "id", "integer", "", "response id (one answered item)"),
-        _e(f, "session_id", "integer", "", "session (sessions.csv id)"),
-        _e(
-            f,
-            "step",
-            "string",
-            "",
-            "plan step id of the survey, e.g. demographics/survey, perception/round-3/survey",
-        ),
-        _e(f, "round", "integer", "", "perception test round, 1-5; empty for demographics"),
-        _e(
-            f,
-            "trial_id",
-            "integer",
-            "",
-            "trial the answer is about (perception and soa: the round's second trial); "
-            "empty for demographics",
-        ),
-        _e(f, "instrument", "string", "", "questionnaire: " + ", ".join(INSTRUMENTS)),
-        _e(
-            f,
-            "instrument_hash",
-            "string",
-            "",
-            "first 16 hex digits of SHA-256 of the instrument's wording as shown "
-            "(any change of wording changes it)",
-        ),
-        _e(f, "item", "string", "", "item id, per instrument: " + items),
-        _e(f, "item_position", "integer", "", "position of the item on its screen, from 1"),
-        _e(
-            f,
-            "raw",
-            "string",
-            "",
-            "answer as given (the option's value): 1-5 for soa, first/second/equal for "
-            "perception, a category or declined for demographics",
-        ),
-        _e(
-            f,
-            "score",
-            "float",
-            "1",
-            "Likert score 1-5, reverse-coded items (soa intended) as 6 − raw; empty for "
-            "choice items and declined answers",
-        ),
-        _e(f, "answered_at", "timestamp", "UTC", "when the answer was saved"),
-        _e(f, "participant_code", "string", "", _CODE_MEANING),
-    ]
+    out = []
+    for c in FILE_COLUMNS[f][:-1]:
+        e = _from_model(f, SurveyResponse, c)
+        if c in _SURVEY_VALUES:
+            e = dataclasses.replace(e, values=_SURVEY_VALUES[c])
+        out.append(e)
+    return [*out, _e(f, "participant_code", "string", "", _CODE_MEANING)]
 
 
 def _perception_codebook() -> list[CodebookEntry]:
@@ -600,15 +310,17 @@ def _perception_codebook() -> list[CodebookEntry]:
             "answer",
             "string",
             "",
-            "“Which trial had more assistance?”: first, second or equal "
-            "(survey_responses.csv raw of perception more_assistance); empty = not answered",
+            "“Which trial had more assistance?” (survey_responses.csv raw of "
+            "perception more_assistance); empty = not answered",
+            PerceptionAnswer,
         ),
         _e(
             f,
             "correct_answer",
             "string",
             "",
-            "first, second or equal: the trial with the higher alpha (equal when Δ = 0)",
+            "the trial with the higher alpha (equal when Δ = 0)",
+            PerceptionAnswer,
         ),
         _e(
             f,
@@ -622,30 +334,12 @@ def _perception_codebook() -> list[CodebookEntry]:
 
 def _event_codebook() -> list[CodebookEntry]:
     f = "events.csv"
-    return [
-        _e(f, "id", "integer", "", "event id (increasing in the order events were stored)"),
-        _e(f, "trial_id", "integer", "", "trial, empty for events outside a trial"),
-        _e(
-            f,
-            "session_id",
-            "integer",
-            "",
-            "study session of the study runner's events (step actions, deviations, ...); "
-            "empty otherwise",
-        ),
-        _e(f, "at", "timestamp", "UTC", "wall-clock time of the event"),
-        _e(f, "t", "float", "s", "loop time of the event, empty when not from the loop"),
-        _e(
-            f,
-            "kind",
-            "string",
-            "",
-            ", ".join(EVENT_KINDS)
-            + ", ... (deviation: a re-run, skip, repeat or correction of the plan, with "
-            "its reason in detail)",
-        ),
-        _e(f, "detail", "json", "", "kind-specific details"),
-    ]
+    return [_from_model(f, Event, c) for c in FILE_COLUMNS[f]]
+
+
+def _sample_codebook() -> list[CodebookEntry]:
+    f = "samples.csv"
+    return [_from_model(f, SampleRow, c) for c in FILE_COLUMNS[f]]
 
 
 def _codebook_codebook() -> list[CodebookEntry]:
@@ -656,6 +350,14 @@ def _codebook_codebook() -> list[CodebookEntry]:
         _e(f, "type", "string", "", "integer, float, boolean, string, timestamp or json"),
         _e(f, "unit", "string", "", "unit of the values (1 = dimensionless; empty = none)"),
         _e(f, "meaning", "string", "", "what the column holds. " + _CONVENTIONS),
+        _e(
+            f,
+            "values",
+            "string",
+            "",
+            "every value a categorical column may hold, separated by |; empty for "
+            "the other columns",
+        ),
     ]
 
 
@@ -1119,7 +821,7 @@ def _write_codebook(path: Path) -> int:
         w = csv.writer(f, lineterminator="\n")
         w.writerow(FILE_COLUMNS["codebook.csv"])
         for e in CODEBOOK:
-            w.writerow([e.file, e.column, e.type, e.unit, e.meaning])
+            w.writerow([e.file, e.column, e.type, e.unit, e.meaning, "|".join(e.values)])
     return len(CODEBOOK)
 
 
@@ -1329,4 +1031,4 @@ def read_codebook(path: str | os.PathLike[str]) -> list[dict[str, str]]:
 
 def codebook_json() -> str:
     """The codebook as JSON (for the API)."""
-    return json.dumps([e.__dict__ for e in CODEBOOK], ensure_ascii=False)
+    return json.dumps([dataclasses.asdict(e) for e in CODEBOOK], ensure_ascii=False)

@@ -48,7 +48,16 @@ from sqlalchemy.dialects import postgresql
 from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
-from backend.vocabulary import AlphaMode, EventKind, SessionStatus, TrialStatus
+from backend.storage.measures import CHANGE_PAUSE_S, PERCEPTIBLE_RANGE
+from backend.vocabulary import (
+    AlphaMode,
+    EventKind,
+    GraspPhase,
+    SessionStage,
+    SessionStatus,
+    StudyPhase,
+    TrialStatus,
+)
 
 TRIAL_STATUSES: Final = tuple(TrialStatus)
 SESSION_STATUSES: Final = tuple(SessionStatus)
@@ -60,6 +69,15 @@ EVENT_KINDS: Final = tuple(EventKind)
 def _in(column: str, values: type[StrEnum]) -> str:
     """A check constraint's text: ``column`` holds one of the enum's values."""
     return f"{column} IN ({', '.join(repr(str(v)) for v in values)})"
+
+
+def _doc(*, doc: str, unit: str = "", values: type[StrEnum] | None = None) -> dict[str, Any]:
+    """A column's ``info``: what it means and its unit, for the export's codebook.
+
+    ``unit`` is "1" for a dimensionless number, "" for none (ids, text, flags);
+    ``values`` is the vocabulary of a categorical column (``backend.vocabulary``).
+    """
+    return {"doc": doc, "unit": unit, "values": values}
 
 
 class UTCDateTime(TypeDecorator[dt.datetime]):
@@ -122,65 +140,267 @@ class Trial(Base):
         Index("ix_trials_session_id", "session_id"),
     )
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
-    # What was asked.
-    task: Mapped[str] = mapped_column(String(64))
-    goal: Mapped[str] = mapped_column(String(64))
-    alpha_mode: Mapped[str] = mapped_column(String(8))
-    alpha_initial: Mapped[float] = mapped_column(Double)
-    control_rate_hz: Mapped[float] = mapped_column(Double)
-    robot: Mapped[str] = mapped_column(String(64))
-    settings: Mapped[dict[str, Any]] = mapped_column(JSONType)
-    session_id: Mapped[int | None] = mapped_column(
-        Integer, ForeignKey("sessions.id", name="fk_trials_session_id"), nullable=True
+    id: Mapped[int] = mapped_column(
+        Integer, primary_key=True, autoincrement=True, info=_doc(doc="trial id")
     )
-    phase: Mapped[str | None] = mapped_column(String(64), nullable=True)
-    step: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    # What was asked.
+    task: Mapped[str] = mapped_column(String(64), info=_doc(doc="task (object to grasp)"))
+    goal: Mapped[str] = mapped_column(String(64), info=_doc(doc="goal pose name"))
+    alpha_mode: Mapped[str] = mapped_column(
+        String(8),
+        info=_doc(
+            doc=(
+                "alpha condition, with alpha_initial: fixed (alpha set by the "
+                "protocol, alpha_initial throughout) or dial (the participant's dial, "
+                "starting at alpha_initial)"
+            ),
+            values=AlphaMode,
+        ),
+    )
+    alpha_initial: Mapped[float] = mapped_column(
+        Double,
+        info=_doc(
+            doc=(
+                "alpha condition, with alpha_mode: the fixed alpha, or where the dial"
+                " starts; in [0, 1]"
+            ),
+            unit="1",
+        ),
+    )
+    control_rate_hz: Mapped[float] = mapped_column(
+        Double, info=_doc(doc="control loop rate", unit="Hz")
+    )
+    robot: Mapped[str] = mapped_column(String(64), info=_doc(doc="robot driver name"))
+    settings: Mapped[dict[str, Any]] = mapped_column(
+        JSONType, info=_doc(doc="every setting in force for the trial")
+    )
+    session_id: Mapped[int | None] = mapped_column(
+        Integer,
+        ForeignKey("sessions.id", name="fk_trials_session_id"),
+        nullable=True,
+        info=_doc(
+            doc=(
+                "study session (sessions.csv id); empty = trial started by hand, outside a session"
+            )
+        ),
+    )
+    phase: Mapped[str | None] = mapped_column(
+        String(64),
+        nullable=True,
+        info=_doc(
+            doc="study protocol phase; empty outside a session",
+            values=StudyPhase,
+        ),
+    )
+    step: Mapped[str | None] = mapped_column(
+        String(64),
+        nullable=True,
+        info=_doc(
+            doc=("study plan step id, e.g. perception/round-2/trial-1; empty outside a session")
+        ),
+    )
     # What happened.
-    started_at: Mapped[dt.datetime] = mapped_column(UTCDateTime)
-    ended_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime, nullable=True)
-    status: Mapped[str] = mapped_column(String(16), default="running")
-    grasp_success: Mapped[bool | None] = mapped_column(Boolean, nullable=True)
-    duration_s: Mapped[float | None] = mapped_column(Double, nullable=True)
-    path_length_m: Mapped[float | None] = mapped_column(Double, nullable=True)
-    alpha_mean: Mapped[float | None] = mapped_column(Double, nullable=True)
-    alpha_std: Mapped[float | None] = mapped_column(Double, nullable=True)
-    alpha_changes: Mapped[int | None] = mapped_column(Integer, nullable=True)
-    theta_d_mean_rad: Mapped[float | None] = mapped_column(Double, nullable=True)
-    samples_count: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    started_at: Mapped[dt.datetime] = mapped_column(
+        UTCDateTime, info=_doc(doc="wall-clock start", unit="UTC")
+    )
+    ended_at: Mapped[dt.datetime | None] = mapped_column(
+        UTCDateTime,
+        nullable=True,
+        info=_doc(
+            doc="wall-clock end; empty while running or when interrupted by a crash", unit="UTC"
+        ),
+    )
+    status: Mapped[str] = mapped_column(
+        String(16),
+        default=TrialStatus.RUNNING,
+        info=_doc(
+            doc="where the trial stands (interrupted: cut by a crash or a shutdown)",
+            values=TrialStatus,
+        ),
+    )
+    grasp_success: Mapped[bool | None] = mapped_column(
+        Boolean,
+        nullable=True,
+        info=_doc(
+            doc=(
+                "the twin's verdict: the object was held by both finger pads and rose"
+                " with the lift (1), not (0); empty = no grasp verdict. The study's "
+                "verdict is success_confirmed; the paper's criterion is "
+                "grasp_success_first_close"
+            )
+        ),
+    )
+    duration_s: Mapped[float | None] = mapped_column(
+        Double,
+        nullable=True,
+        info=_doc(doc="loop time from the first to the last sample", unit="s"),
+    )
+    path_length_m: Mapped[float | None] = mapped_column(
+        Double,
+        nullable=True,
+        info=_doc(
+            doc=(
+                "TCP path length of the whole trial: sum of |Δp_tcp| between "
+                "consecutive samples, the robot's grasp motion (approach and lift) "
+                "included"
+            ),
+            unit="m",
+        ),
+    )
+    alpha_mean: Mapped[float | None] = mapped_column(
+        Double,
+        nullable=True,
+        info=_doc(doc="mean alpha over the samples (exact when constant)", unit="1"),
+    )
+    alpha_std: Mapped[float | None] = mapped_column(
+        Double,
+        nullable=True,
+        info=_doc(
+            doc=(
+                "population standard deviation of alpha over the samples; exactly 0 "
+                "when alpha never changed"
+            ),
+            unit="1",
+        ),
+    )
+    alpha_changes: Mapped[int | None] = mapped_column(
+        Integer,
+        nullable=True,
+        info=_doc(
+            doc=(
+                "changes of alpha as a person makes them: a sample whose alpha "
+                "differs from the previous one is a changed sample, and a run of "
+                f"changed samples with pauses of at most {CHANGE_PAUSE_S} s between "
+                "them is one change"
+            ),
+            unit="count",
+        ),
+    )
+    theta_d_mean_rad: Mapped[float | None] = mapped_column(
+        Double,
+        nullable=True,
+        info=_doc(
+            doc=("mean theta_d over the samples where it is defined (empty theta_d skipped)"),
+            unit="rad",
+        ),
+    )
+    samples_count: Mapped[int | None] = mapped_column(
+        Integer, nullable=True, info=_doc(doc="samples recorded", unit="count")
+    )
     # The plan's coordinates of a study trial (added with the study: after the rest, in
     # the order the migration appended them, which the export's columns keep).
-    round: Mapped[int | None] = mapped_column(Integer, nullable=True)
-    pair_position: Mapped[int | None] = mapped_column(Integer, nullable=True)
-    delta: Mapped[float | None] = mapped_column(Double, nullable=True)
-    alpha_shown: Mapped[bool | None] = mapped_column(Boolean, nullable=True)
-    data_collection: Mapped[bool | None] = mapped_column(Boolean, nullable=True)
-    attempt: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    round: Mapped[int | None] = mapped_column(
+        Integer, nullable=True, info=_doc(doc="perception test round, 1-5; empty outside the test")
+    )
+    pair_position: Mapped[int | None] = mapped_column(
+        Integer,
+        nullable=True,
+        info=_doc(
+            doc=(
+                "position in the perception round's pair: 1 = first, 2 = second "
+                "trial; empty outside the test"
+            )
+        ),
+    )
+    delta: Mapped[float | None] = mapped_column(
+        Double,
+        nullable=True,
+        info=_doc(
+            doc=(
+                "the perception round's Δ = |alpha of the first − alpha of the second"
+                " trial|; empty outside the test"
+            ),
+            unit="1",
+        ),
+    )
+    alpha_shown: Mapped[bool | None] = mapped_column(
+        Boolean, nullable=True, info=_doc(doc="alpha was shown on the participant's display")
+    )
+    data_collection: Mapped[bool | None] = mapped_column(
+        Boolean, nullable=True, info=_doc(doc="a recorded trial of the preference study")
+    )
+    attempt: Mapped[int | None] = mapped_column(
+        Integer,
+        nullable=True,
+        info=_doc(
+            doc=(
+                "run of this plan step, from 1 (repeats and re-runs after an interruption count up)"
+            ),
+            unit="count",
+        ),
+    )
     # What the experimenter confirmed (study trials): the success they accepted for the
     # step (NULL: not confirmed, e.g. re-run after an interruption).
-    success_confirmed: Mapped[bool | None] = mapped_column(Boolean, nullable=True)
+    success_confirmed: Mapped[bool | None] = mapped_column(
+        Boolean,
+        nullable=True,
+        info=_doc(
+            doc=(
+                "grasp success the experimenter accepted for the step, 1/0; empty = "
+                "not accepted (e.g. interrupted and re-run) or not a study trial"
+            )
+        ),
+    )
     # The measures added by migration 0004 (``backend.storage.measures``), and the
     # robot's verdict by the paper's criterion (the object between the fingers after
     # the first closing) beside ``grasp_success`` (held and rose).
-    alpha_start: Mapped[float | None] = mapped_column(Double, nullable=True)
-    alpha_min: Mapped[float | None] = mapped_column(Double, nullable=True)
-    alpha_max: Mapped[float | None] = mapped_column(Double, nullable=True)
-    alpha_final: Mapped[float | None] = mapped_column(Double, nullable=True)
-    alpha_perceptible_change: Mapped[bool | None] = mapped_column(Boolean, nullable=True)
-    path_length_to_grasp_m: Mapped[float | None] = mapped_column(Double, nullable=True)
-    grasp_success_first_close: Mapped[bool | None] = mapped_column(Boolean, nullable=True)
+    alpha_start: Mapped[float | None] = mapped_column(
+        Double,
+        nullable=True,
+        info=_doc(doc="alpha at the trial's start (its first sample)", unit="1"),
+    )
+    alpha_min: Mapped[float | None] = mapped_column(
+        Double, nullable=True, info=_doc(doc="smallest alpha over the samples", unit="1")
+    )
+    alpha_max: Mapped[float | None] = mapped_column(
+        Double, nullable=True, info=_doc(doc="largest alpha over the samples", unit="1")
+    )
+    alpha_final: Mapped[float | None] = mapped_column(
+        Double, nullable=True, info=_doc(doc="alpha at the trial's end (its last sample)", unit="1")
+    )
+    alpha_perceptible_change: Mapped[bool | None] = mapped_column(
+        Boolean,
+        nullable=True,
+        info=_doc(
+            doc=(
+                f"alpha_max − alpha_min ≥ {PERCEPTIBLE_RANGE} (the smallest Δ the paper "
+                "found perceived), 1/0"
+            )
+        ),
+    )
+    path_length_to_grasp_m: Mapped[float | None] = mapped_column(
+        Double,
+        nullable=True,
+        info=_doc(
+            doc=(
+                "TCP path length until the grasp started (the grasp button; the "
+                "robot's own approach and lift left out): the participant's own "
+                "trajectory, the length the paper's RQ3 relates to the sense of "
+                "agency. The whole path_length_m when no grasp started"
+            ),
+            unit="m",
+        ),
+    )
+    grasp_success_first_close: Mapped[bool | None] = mapped_column(
+        Boolean,
+        nullable=True,
+        info=_doc(
+            doc=(
+                "the paper's criterion: the object was inside the gripper (both "
+                "finger pads pressing on it) after its first closing (1), not (0); "
+                "empty = the gripper did not close, or a trial recorded before this "
+                "was measured"
+            )
+        ),
+    )
 
 
-def _f() -> Mapped[float]:
-    return mapped_column(Double, nullable=False)
+def _fn(*, info: dict[str, Any]) -> Mapped[float | None]:
+    return mapped_column(Double, nullable=True, info=info)
 
 
-def _fn() -> Mapped[float | None]:
-    return mapped_column(Double, nullable=True)
-
-
-def _b() -> Mapped[bool]:
-    return mapped_column(Boolean, nullable=False)
+def _b(*, info: dict[str, Any]) -> Mapped[bool]:
+    return mapped_column(Boolean, nullable=False, info=info)
 
 
 class SampleRow(Base):
@@ -195,57 +415,191 @@ class SampleRow(Base):
     __tablename__ = "samples"
 
     trial_id: Mapped[int] = mapped_column(
-        Integer, ForeignKey("trials.id", ondelete="CASCADE"), primary_key=True
+        Integer,
+        ForeignKey("trials.id", ondelete="CASCADE"),
+        primary_key=True,
+        info=_doc(doc="trial (trials.csv id)"),
     )
-    tick: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=False)
-    t: Mapped[float | None] = _fn()
-    alpha: Mapped[float | None] = _fn()
-    joy_x: Mapped[float | None] = _fn()
-    joy_y: Mapped[float | None] = _fn()
-    joy_twist: Mapped[float | None] = _fn()
-    grasp_button: Mapped[bool] = _b()
-    input_age: Mapped[float | None] = _fn()
-    a_user_x: Mapped[float | None] = _fn()
-    a_user_y: Mapped[float | None] = _fn()
-    a_user_z: Mapped[float | None] = _fn()
-    a_robot_x: Mapped[float | None] = _fn()
-    a_robot_y: Mapped[float | None] = _fn()
-    a_robot_z: Mapped[float | None] = _fn()
-    a_out_x: Mapped[float | None] = _fn()
-    a_out_y: Mapped[float | None] = _fn()
-    a_out_z: Mapped[float | None] = _fn()
-    v_sent_x: Mapped[float | None] = _fn()
-    v_sent_y: Mapped[float | None] = _fn()
-    v_sent_z: Mapped[float | None] = _fn()
-    theta_d: Mapped[float | None] = _fn()
-    p_tcp_x: Mapped[float | None] = _fn()
-    p_tcp_y: Mapped[float | None] = _fn()
-    p_tcp_z: Mapped[float | None] = _fn()
-    quat_tcp_w: Mapped[float | None] = _fn()
-    quat_tcp_x: Mapped[float | None] = _fn()
-    quat_tcp_y: Mapped[float | None] = _fn()
-    quat_tcp_z: Mapped[float | None] = _fn()
-    q1: Mapped[float | None] = _fn()
-    q2: Mapped[float | None] = _fn()
-    q3: Mapped[float | None] = _fn()
-    q4: Mapped[float | None] = _fn()
-    q5: Mapped[float | None] = _fn()
-    q6: Mapped[float | None] = _fn()
-    q7: Mapped[float | None] = _fn()
-    dq1: Mapped[float | None] = _fn()
-    dq2: Mapped[float | None] = _fn()
-    dq3: Mapped[float | None] = _fn()
-    dq4: Mapped[float | None] = _fn()
-    dq5: Mapped[float | None] = _fn()
-    dq6: Mapped[float | None] = _fn()
-    dq7: Mapped[float | None] = _fn()
-    gripper_opening: Mapped[float | None] = _fn()
-    grasp_phase: Mapped[str] = mapped_column(String(16), nullable=False)
-    stale_input: Mapped[bool] = _b()
-    speed_limited: Mapped[bool] = _b()
-    workspace_limited: Mapped[bool] = _b()
-    goal_limited: Mapped[bool] = _b()
-    estop: Mapped[bool] = _b()
+    tick: Mapped[int] = mapped_column(
+        Integer,
+        primary_key=True,
+        autoincrement=False,
+        info=_doc(doc="control tick index within the trial, from 0", unit="tick"),
+    )
+    t: Mapped[float | None] = _fn(
+        info=_doc(doc="loop time of the tick (control loop clock)", unit="s")
+    )
+    alpha: Mapped[float | None] = _fn(
+        info=_doc(
+            doc=(
+                "arbitration weight in [0, 1]: a_out = alpha·a_robot + "
+                "(1−alpha)·a_user (directions); fixed or the participant's dial"
+            ),
+            unit="1",
+        )
+    )
+    joy_x: Mapped[float | None] = _fn(
+        info=_doc(doc="joystick left/right axis in [-1, 1], right positive", unit="1")
+    )
+    joy_y: Mapped[float | None] = _fn(
+        info=_doc(doc="joystick forward/back axis in [-1, 1], away positive", unit="1")
+    )
+    joy_twist: Mapped[float | None] = _fn(
+        info=_doc(doc="joystick twist in [-1, 1], positive raises the TCP", unit="1")
+    )
+    grasp_button: Mapped[bool] = _b(info=_doc(doc="grasp button held (1) at this tick"))
+    input_age: Mapped[float | None] = _fn(
+        info=_doc(
+            doc=(
+                "age of the input used at this tick; empty = no input received yet (infinite age)"
+            ),
+            unit="s",
+        )
+    )
+    a_user_x: Mapped[float | None] = _fn(
+        info=_doc(
+            doc="user's commanded TCP velocity (joystick), base frame, x component", unit="m/s"
+        )
+    )
+    a_user_y: Mapped[float | None] = _fn(
+        info=_doc(
+            doc="user's commanded TCP velocity (joystick), base frame, y component", unit="m/s"
+        )
+    )
+    a_user_z: Mapped[float | None] = _fn(
+        info=_doc(
+            doc="user's commanded TCP velocity (joystick), base frame, z component", unit="m/s"
+        )
+    )
+    a_robot_x: Mapped[float | None] = _fn(
+        info=_doc(
+            doc=(
+                "robot's autonomous TCP velocity command (toward the goal), base frame, x component"
+            ),
+            unit="m/s",
+        )
+    )
+    a_robot_y: Mapped[float | None] = _fn(
+        info=_doc(
+            doc=(
+                "robot's autonomous TCP velocity command (toward the goal), base frame, y component"
+            ),
+            unit="m/s",
+        )
+    )
+    a_robot_z: Mapped[float | None] = _fn(
+        info=_doc(
+            doc=(
+                "robot's autonomous TCP velocity command (toward the goal), base frame, z component"
+            ),
+            unit="m/s",
+        )
+    )
+    a_out_x: Mapped[float | None] = _fn(
+        info=_doc(
+            doc=(
+                "TCP velocity command after arbitration, goal rule and safety limits,"
+                " base frame, x component"
+            ),
+            unit="m/s",
+        )
+    )
+    a_out_y: Mapped[float | None] = _fn(
+        info=_doc(
+            doc=(
+                "TCP velocity command after arbitration, goal rule and safety limits,"
+                " base frame, y component"
+            ),
+            unit="m/s",
+        )
+    )
+    a_out_z: Mapped[float | None] = _fn(
+        info=_doc(
+            doc=(
+                "TCP velocity command after arbitration, goal rule and safety limits,"
+                " base frame, z component"
+            ),
+            unit="m/s",
+        )
+    )
+    v_sent_x: Mapped[float | None] = _fn(
+        info=_doc(
+            doc=("TCP velocity the driver reports it actually sent, base frame, x component"),
+            unit="m/s",
+        )
+    )
+    v_sent_y: Mapped[float | None] = _fn(
+        info=_doc(
+            doc=("TCP velocity the driver reports it actually sent, base frame, y component"),
+            unit="m/s",
+        )
+    )
+    v_sent_z: Mapped[float | None] = _fn(
+        info=_doc(
+            doc=("TCP velocity the driver reports it actually sent, base frame, z component"),
+            unit="m/s",
+        )
+    )
+    theta_d: Mapped[float | None] = _fn(
+        info=_doc(
+            doc=(
+                "disagreement angle between a_out and a_user, atan2(|a_out×a_user|, "
+                "a_out·a_user); empty = undefined (either is zero)"
+            ),
+            unit="rad",
+        )
+    )
+    p_tcp_x: Mapped[float | None] = _fn(info=_doc(doc="TCP position, base frame, x", unit="m"))
+    p_tcp_y: Mapped[float | None] = _fn(info=_doc(doc="TCP position, base frame, y", unit="m"))
+    p_tcp_z: Mapped[float | None] = _fn(info=_doc(doc="TCP position, base frame, z", unit="m"))
+    quat_tcp_w: Mapped[float | None] = _fn(
+        info=_doc(doc="TCP orientation quaternion (w, x, y, z), w", unit="1")
+    )
+    quat_tcp_x: Mapped[float | None] = _fn(
+        info=_doc(doc="TCP orientation quaternion (w, x, y, z), x", unit="1")
+    )
+    quat_tcp_y: Mapped[float | None] = _fn(
+        info=_doc(doc="TCP orientation quaternion (w, x, y, z), y", unit="1")
+    )
+    quat_tcp_z: Mapped[float | None] = _fn(
+        info=_doc(doc="TCP orientation quaternion (w, x, y, z), z", unit="1")
+    )
+    q1: Mapped[float | None] = _fn(info=_doc(doc="arm joint 1 angle", unit="rad"))
+    q2: Mapped[float | None] = _fn(info=_doc(doc="arm joint 2 angle", unit="rad"))
+    q3: Mapped[float | None] = _fn(info=_doc(doc="arm joint 3 angle", unit="rad"))
+    q4: Mapped[float | None] = _fn(info=_doc(doc="arm joint 4 angle", unit="rad"))
+    q5: Mapped[float | None] = _fn(info=_doc(doc="arm joint 5 angle", unit="rad"))
+    q6: Mapped[float | None] = _fn(info=_doc(doc="arm joint 6 angle", unit="rad"))
+    q7: Mapped[float | None] = _fn(info=_doc(doc="arm joint 7 angle", unit="rad"))
+    dq1: Mapped[float | None] = _fn(info=_doc(doc="arm joint 1 velocity", unit="rad/s"))
+    dq2: Mapped[float | None] = _fn(info=_doc(doc="arm joint 2 velocity", unit="rad/s"))
+    dq3: Mapped[float | None] = _fn(info=_doc(doc="arm joint 3 velocity", unit="rad/s"))
+    dq4: Mapped[float | None] = _fn(info=_doc(doc="arm joint 4 velocity", unit="rad/s"))
+    dq5: Mapped[float | None] = _fn(info=_doc(doc="arm joint 5 velocity", unit="rad/s"))
+    dq6: Mapped[float | None] = _fn(info=_doc(doc="arm joint 6 velocity", unit="rad/s"))
+    dq7: Mapped[float | None] = _fn(info=_doc(doc="arm joint 7 velocity", unit="rad/s"))
+    gripper_opening: Mapped[float | None] = _fn(
+        info=_doc(doc="distance between the gripper's finger pads", unit="m")
+    )
+    grasp_phase: Mapped[str] = mapped_column(
+        String(16),
+        nullable=False,
+        info=_doc(
+            doc="where the grasp action stands (approach, close and lift run it)",
+            values=GraspPhase,
+        ),
+    )
+    stale_input: Mapped[bool] = _b(
+        info=_doc(doc="newest input older than the timeout or absent: zero command")
+    )
+    speed_limited: Mapped[bool] = _b(info=_doc(doc="the speed limit scaled the command down"))
+    workspace_limited: Mapped[bool] = _b(
+        info=_doc(doc="the workspace box removed part of the command")
+    )
+    goal_limited: Mapped[bool] = _b(
+        info=_doc(doc="the goal rule (slow down, stop at the goal) changed the command")
+    )
+    estop: Mapped[bool] = _b(info=_doc(doc="the emergency stop was engaged: zero command"))
 
 
 class Event(Base):
@@ -264,17 +618,48 @@ class Event(Base):
         Index("ix_events_session_id", "session_id", "id"),
     )
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    id: Mapped[int] = mapped_column(
+        Integer,
+        primary_key=True,
+        autoincrement=True,
+        info=_doc(doc="event id (increasing in the order events were stored)"),
+    )
     trial_id: Mapped[int | None] = mapped_column(
-        Integer, ForeignKey("trials.id", ondelete="CASCADE"), nullable=True
+        Integer,
+        ForeignKey("trials.id", ondelete="CASCADE"),
+        nullable=True,
+        info=_doc(doc="trial, empty for events outside a trial"),
     )
     session_id: Mapped[int | None] = mapped_column(
-        Integer, ForeignKey("sessions.id", name="fk_events_session_id"), nullable=True
+        Integer,
+        ForeignKey("sessions.id", name="fk_events_session_id"),
+        nullable=True,
+        info=_doc(
+            doc=(
+                "study session of the study runner's events (step actions, "
+                "deviations, ...); empty otherwise"
+            )
+        ),
     )
-    at: Mapped[dt.datetime] = mapped_column(UTCDateTime)
-    t: Mapped[float | None] = mapped_column(Double, nullable=True)
-    kind: Mapped[str] = mapped_column(String(32))
-    detail: Mapped[dict[str, Any]] = mapped_column(JSONType)
+    at: Mapped[dt.datetime] = mapped_column(
+        UTCDateTime, info=_doc(doc="wall-clock time of the event", unit="UTC")
+    )
+    t: Mapped[float | None] = mapped_column(
+        Double,
+        nullable=True,
+        info=_doc(doc="loop time of the event, empty when not from the loop", unit="s"),
+    )
+    kind: Mapped[str] = mapped_column(
+        String(32),
+        info=_doc(
+            doc=(
+                "what the event records (deviation: a re-run, skip, repeat or "
+                "correction of the plan, with its reason in detail)"
+            ),
+            values=EventKind,
+        ),
+    )
+    detail: Mapped[dict[str, Any]] = mapped_column(JSONType, info=_doc(doc="kind-specific details"))
 
 
 class Participant(Base):
@@ -287,14 +672,39 @@ class Participant(Base):
     __tablename__ = "participants"
     __table_args__ = (UniqueConstraint("code", name="uq_participants_code"),)
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
-    code: Mapped[str] = mapped_column(String(32))
-    seed: Mapped[int] = mapped_column(BigInteger)
-    plan_generator: Mapped[str] = mapped_column(String(64))
-    plan_version: Mapped[int] = mapped_column(Integer)
-    plan: Mapped[dict[str, Any]] = mapped_column(JSONType)
-    notes: Mapped[str] = mapped_column(Text, default="")
-    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime)
+    id: Mapped[int] = mapped_column(
+        Integer,
+        primary_key=True,
+        autoincrement=True,
+        info=_doc(doc="participant id (sessions.csv participant_id)"),
+    )
+    code: Mapped[str] = mapped_column(
+        String(32), info=_doc(doc="pseudonymous participant code (no name, no contact)")
+    )
+    seed: Mapped[int] = mapped_column(
+        BigInteger, info=_doc(doc="seed the participant's plan was drawn from")
+    )
+    plan_generator: Mapped[str] = mapped_column(
+        String(64), info=_doc(doc="generator that drew the plan from the seed")
+    )
+    plan_version: Mapped[int] = mapped_column(
+        Integer, info=_doc(doc="version of the plan generator")
+    )
+    plan: Mapped[dict[str, Any]] = mapped_column(
+        JSONType,
+        info=_doc(
+            doc=(
+                "the plan drawn from seed, whole (JSON; not exported: the plan's rows"
+                " are the trials and perception.csv)"
+            )
+        ),
+    )
+    notes: Mapped[str] = mapped_column(
+        Text, default="", info=_doc(doc="the experimenter's notes (never exported)")
+    )
+    created_at: Mapped[dt.datetime] = mapped_column(
+        UTCDateTime, info=_doc(doc="enrolment time", unit="UTC")
+    )
 
 
 class StudySession(Base):
@@ -314,24 +724,83 @@ class StudySession(Base):
         Index("ix_sessions_participant_id", "participant_id"),
     )
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
-    participant_id: Mapped[int] = mapped_column(
-        Integer, ForeignKey("participants.id", name="fk_sessions_participant_id")
+    id: Mapped[int] = mapped_column(
+        Integer,
+        primary_key=True,
+        autoincrement=True,
+        info=_doc(doc="session id: one participant's run through their plan"),
     )
-    status: Mapped[str] = mapped_column(String(16), default="active")
-    step_index: Mapped[int] = mapped_column(Integer, default=0)
-    stage: Mapped[str] = mapped_column(String(16))
-    attempt: Mapped[int] = mapped_column(Integer, default=1)
-    trial_id: Mapped[int | None] = mapped_column(Integer, nullable=True)
-    proposed_success: Mapped[bool | None] = mapped_column(Boolean, nullable=True)
-    paused: Mapped[bool] = mapped_column(Boolean, default=False)
-    unblinded: Mapped[bool] = mapped_column(Boolean, default=False)
-    revision: Mapped[int] = mapped_column(Integer, default=0)
-    tablet_token_sha256: Mapped[str | None] = mapped_column(String(64), nullable=True)
-    tablet_paired_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime, nullable=True)
-    started_at: Mapped[dt.datetime] = mapped_column(UTCDateTime)
-    updated_at: Mapped[dt.datetime] = mapped_column(UTCDateTime)
-    ended_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    participant_id: Mapped[int] = mapped_column(
+        Integer,
+        ForeignKey("participants.id", name="fk_sessions_participant_id"),
+        info=_doc(doc="participant (participants.csv id)"),
+    )
+    status: Mapped[str] = mapped_column(
+        String(16),
+        default=SessionStatus.ACTIVE,
+        info=_doc(doc="whether the session runs", values=SessionStatus),
+    )
+    step_index: Mapped[int] = mapped_column(
+        Integer,
+        default=0,
+        info=_doc(
+            doc=(
+                "index of the current step in the participant's plan, from 0 (the "
+                "plan's length once completed)"
+            )
+        ),
+    )
+    stage: Mapped[str] = mapped_column(
+        String(16),
+        info=_doc(
+            doc="where the current step stands (see the study runner)",
+            values=SessionStage,
+        ),
+    )
+    attempt: Mapped[int] = mapped_column(
+        Integer, default=1, info=_doc(doc="run of the current step, from 1", unit="count")
+    )
+    trial_id: Mapped[int | None] = mapped_column(
+        Integer, nullable=True, info=_doc(doc="the current step's newest trial; empty = none")
+    )
+    proposed_success: Mapped[bool | None] = mapped_column(
+        Boolean,
+        nullable=True,
+        info=_doc(
+            doc=(
+                "grasp success the robot reported for that trial, awaiting the "
+                "experimenter's confirmation; empty = none"
+            )
+        ),
+    )
+    paused: Mapped[bool] = mapped_column(
+        Boolean, default=False, info=_doc(doc="the session is paused")
+    )
+    unblinded: Mapped[bool] = mapped_column(
+        Boolean,
+        default=False,
+        info=_doc(doc="the experimenter's view shows the hidden alpha (a logged deviation)"),
+    )
+    revision: Mapped[int] = mapped_column(
+        Integer, default=0, info=_doc(doc="transitions so far", unit="count")
+    )
+    tablet_token_sha256: Mapped[str | None] = mapped_column(
+        String(64),
+        nullable=True,
+        info=_doc(doc="SHA-256 of the paired tablet's token (never exported: a credential)"),
+    )
+    tablet_paired_at: Mapped[dt.datetime | None] = mapped_column(
+        UTCDateTime, nullable=True, info=_doc(doc="tablet paired; empty = not paired", unit="UTC")
+    )
+    started_at: Mapped[dt.datetime] = mapped_column(
+        UTCDateTime, info=_doc(doc="session start", unit="UTC")
+    )
+    updated_at: Mapped[dt.datetime] = mapped_column(
+        UTCDateTime, info=_doc(doc="last transition", unit="UTC")
+    )
+    ended_at: Mapped[dt.datetime | None] = mapped_column(
+        UTCDateTime, nullable=True, info=_doc(doc="session end; empty while active", unit="UTC")
+    )
 
 
 class SurveyResponse(Base):
@@ -349,22 +818,86 @@ class SurveyResponse(Base):
         Index("ix_survey_responses_session_id", "session_id", "id"),
     )
 
-    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    id: Mapped[int] = mapped_column(
+        Integer,
+        primary_key=True,
+        autoincrement=True,
+        info=_doc(doc="response id (one answered item)"),
+    )
     session_id: Mapped[int] = mapped_column(
-        Integer, ForeignKey("sessions.id", name="fk_survey_responses_session_id")
+        Integer,
+        ForeignKey("sessions.id", name="fk_survey_responses_session_id"),
+        info=_doc(doc="session (sessions.csv id)"),
     )
-    step: Mapped[str] = mapped_column(String(64))
-    round: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    step: Mapped[str] = mapped_column(
+        String(64),
+        info=_doc(
+            doc=("plan step id of the survey, e.g. demographics/survey, perception/round-3/survey")
+        ),
+    )
+    round: Mapped[int | None] = mapped_column(
+        Integer, nullable=True, info=_doc(doc="perception test round, 1-5; empty for demographics")
+    )
     trial_id: Mapped[int | None] = mapped_column(
-        Integer, ForeignKey("trials.id", name="fk_survey_responses_trial_id"), nullable=True
+        Integer,
+        ForeignKey("trials.id", name="fk_survey_responses_trial_id"),
+        nullable=True,
+        info=_doc(
+            doc=(
+                "trial the answer is about (perception and soa: the round's second "
+                "trial); empty for demographics"
+            )
+        ),
     )
-    instrument: Mapped[str] = mapped_column(String(32))
-    instrument_hash: Mapped[str] = mapped_column(String(16))
-    item: Mapped[str] = mapped_column(String(32))
-    item_position: Mapped[int] = mapped_column(Integer)
-    raw: Mapped[str] = mapped_column(String(64))
-    score: Mapped[float | None] = mapped_column(Double, nullable=True)
-    answered_at: Mapped[dt.datetime] = mapped_column(UTCDateTime)
+    instrument: Mapped[str] = mapped_column(
+        String(32), info=_doc(doc="questionnaire: demographics, perception, soa")
+    )
+    instrument_hash: Mapped[str] = mapped_column(
+        String(16),
+        info=_doc(
+            doc=(
+                "first 16 hex digits of SHA-256 of the instrument's wording as shown "
+                "(any change of wording changes it)"
+            )
+        ),
+    )
+    item: Mapped[str] = mapped_column(
+        String(32),
+        info=_doc(
+            doc=(
+                "item id, per instrument: demographics: age_range, gender, "
+                "race_ethnicity; perception: more_assistance; soa: obey, control, "
+                "intended, movement"
+            )
+        ),
+    )
+    item_position: Mapped[int] = mapped_column(
+        Integer, info=_doc(doc="position of the item on its screen, from 1")
+    )
+    raw: Mapped[str] = mapped_column(
+        String(64),
+        info=_doc(
+            doc=(
+                "answer as given (the option's value): 1-5 for soa, "
+                "first/second/equal for perception, a category or declined for "
+                "demographics"
+            )
+        ),
+    )
+    score: Mapped[float | None] = mapped_column(
+        Double,
+        nullable=True,
+        info=_doc(
+            doc=(
+                "Likert score 1-5, reverse-coded items (soa intended) as 6 − raw; "
+                "empty for choice items and declined answers"
+            ),
+            unit="1",
+        ),
+    )
+    answered_at: Mapped[dt.datetime] = mapped_column(
+        UTCDateTime, info=_doc(doc="when the answer was saved", unit="UTC")
+    )
 
 
 #: Column names of ``samples``, in table order (the order of the writer's tuples and the CSV).
