@@ -18,7 +18,11 @@ complete:
   position, the answer and whether it was correct.
 - ``events.csv``: every event, the study runner's (step actions, deviations) included.
 - ``samples.csv``: one row per control tick.
-- ``codebook.csv``: one row per column of every file: file, column, type, unit, meaning.
+- ``codebook.csv``: one row per column of every file: file, column, type, unit, meaning,
+  values (the vocabulary of a categorical column). It is generated: from the models'
+  column ``info`` (``backend.storage.models``), the vocabularies
+  (``backend.vocabulary``) and the instruments, and here only for the columns the
+  export derives (participant codes, demographics, perception rounds).
 
 Memory stays flat whatever the size: every file is written from a streaming
 cursor (rows fetched in chunks), never from a whole table in memory.
