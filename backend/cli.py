@@ -235,7 +235,9 @@ def _cmd_export(args: argparse.Namespace) -> int:
     settings = _settings(data_dir=args.data_dir)
     store = DatabaseTrialStore.open(settings.resolved_database_url, writer=False)
     try:
-        counts = store.export(args.out, progress=lambda msg: print(msg, flush=True))
+        counts = store.export(
+            args.out, progress=lambda msg: print(msg, flush=True), fmt=args.format
+        )
     finally:
         store.close()
     for name, rows in counts.items():
@@ -244,8 +246,18 @@ def _cmd_export(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench_export(args: argparse.Namespace) -> int:
-    from backend.storage.bench import bench_export  # noqa: PLC0415
+    from backend.storage.bench import bench_export, bench_export_parquet  # noqa: PLC0415
 
+    if args.format == "parquet":
+        figures = bench_export_parquet(
+            args.rows,
+            db_path=args.db,
+            workers=args.workers,
+            repeat=args.repeat,
+            progress=lambda msg: print(msg, flush=True),
+        )
+        _emit(figures, "bench export --format parquet", args.json)
+        return 0
     figures = bench_export(
         args.rows,
         db_path=args.db,
@@ -325,6 +337,12 @@ def build_parser() -> argparse.ArgumentParser:
     export = sub.add_parser("export", help="write every table as CSV with its codebook")
     export.add_argument("--out", type=Path, required=True, help="output folder")
     export.add_argument("--data-dir", type=Path, default=None, help="default ./data")
+    export.add_argument(
+        "--format",
+        choices=("csv", "parquet"),
+        default="csv",
+        help="csv (default) or parquet (the same tables and codebook; zstd)",
+    )
     export.set_defaults(func=_cmd_export)
 
     sim = sub.add_parser("simulate", help="one scripted trial on the twin")
@@ -361,6 +379,12 @@ def build_parser() -> argparse.ArgumentParser:
     bexp.add_argument("--db", type=Path, default=None, help="reuse or keep this sample database")
     bexp.add_argument("--workers", type=_positive(int), default=2)
     bexp.add_argument("--repeat", type=_positive(int), default=1)
+    bexp.add_argument(
+        "--format",
+        choices=("csv", "parquet"),
+        default="csv",
+        help="csv: against sqlite3's CLI; parquet: size and time against our CSV",
+    )
     bexp.add_argument("--json", action="store_true", help="last stdout line: one JSON object")
     bexp.set_defaults(func=_cmd_bench_export)
     bwr = bench.add_parser("writer", help="the sample writer's sustained rate and commit lag")

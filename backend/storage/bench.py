@@ -298,6 +298,90 @@ def bench_export(
                     Path(str(base / "bench.db") + suffix).unlink(missing_ok=True)
 
 
+def bench_export_parquet(
+    rows: int = 10_000_000,
+    *,
+    db_path: str | os.PathLike[str] | None = None,
+    workers: int = 2,
+    repeat: int = 1,
+    progress: Progress | None = None,
+) -> dict[str, Any]:
+    """Export ``rows`` samples as CSV and as Parquet (``export_study_parquet``); figures.
+
+    Builds the database in a temporary folder unless ``db_path`` names one made
+    by ``make_sample_db``. Each of ``repeat`` rounds writes the CSV export, then
+    the Parquet export; the best time of each is compared. ``size_ratio`` =
+    samples.csv / samples.parquet bytes (> 1: Parquet is smaller), ``time_ratio``
+    = CSV s / Parquet s (> 1: Parquet is faster). ``parquet_peak_rss_mb`` and
+    ``parquet_rss_growth_mb`` are this process's resident memory during the
+    Parquet export.
+    """
+    from backend.storage.export_parquet import export_study_parquet  # noqa: PLC0415
+
+    base = Path(tempfile.mkdtemp(prefix="soalab-bench-parquet-"))
+    figures: dict[str, Any] = {}
+    try:
+        if db_path is None:
+            db = base / "bench.db"
+            _say(progress, f"generating {rows:,} samples in {db} ...")
+            figures["generate_s"] = make_sample_db(db, rows, progress=progress)
+        else:
+            db = Path(db_path)
+        with sqlite3.connect(db) as con:
+            rows = int(con.execute("SELECT count(*) FROM samples").fetchone()[0])
+        figures["rows"] = rows
+        with open(db, "rb") as f:  # warm the page cache for both
+            while f.read(1 << 24):
+                pass
+        import adbc_driver_sqlite.dbapi  # noqa: F401, PLC0415
+        import pyarrow.parquet  # type: ignore[import-untyped]  # noqa: F401, PLC0415
+
+        csv_times: list[float] = []
+        pq_times: list[float] = []
+        peak = growth = 0.0
+        engine = make_engine(f"sqlite:///{db}")
+        try:
+            for i in range(repeat):
+                out = base / "csv"
+                _say(progress, f"round {i + 1}/{repeat}: CSV ...")
+                t0 = time.perf_counter()
+                export_study(engine, out, workers=workers)
+                csv_times.append(time.perf_counter() - t0)
+                figures["csv_mb"] = (out / "samples.csv").stat().st_size / 1e6
+                shutil.rmtree(out)
+                _say(progress, f"  CSV: {csv_times[-1]:.2f} s; Parquet ...")
+                out = base / "parquet"
+                with _RssSampler() as rss:
+                    t0 = time.perf_counter()
+                    result = export_study_parquet(engine, out, workers=workers)
+                    pq_times.append(time.perf_counter() - t0)
+                peak = max(peak, rss.peak_bytes / 1e6)
+                growth = max(growth, (rss.peak_bytes - rss.start_bytes) / 1e6)
+                if result.rows["samples.parquet"] != rows:  # pragma: no cover
+                    raise RuntimeError(f"exported {result.rows['samples.parquet']} of {rows}")
+                figures["parquet_mb"] = (out / "samples.parquet").stat().st_size / 1e6
+                shutil.rmtree(out)
+                _say(progress, f"  Parquet: {pq_times[-1]:.2f} s")
+        finally:
+            engine.dispose()
+        figures.update(
+            {
+                "csv_s": min(csv_times),
+                "parquet_s": min(pq_times),
+                "size_ratio": figures["csv_mb"] / figures["parquet_mb"],
+                "time_ratio": min(csv_times) / min(pq_times),
+                "parquet_peak_rss_mb": peak,
+                "parquet_rss_growth_mb": growth,
+                "workers": workers,
+                "csv_runs_s": csv_times,
+                "parquet_runs_s": pq_times,
+            }
+        )
+        return figures
+    finally:
+        shutil.rmtree(base, ignore_errors=True)
+
+
 # -- writer ------------------------------------------------------------------------------
 
 

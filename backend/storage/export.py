@@ -721,12 +721,15 @@ def _session_rounds(session_id: int, plan_json: Any) -> list[_RoundSteps]:
         return []
 
 
-def _export_perception(engine: Engine, path: Path, where: Any, chunk_sessions: int = 200) -> int:
-    """perception.csv: one row per round of every session, from its plan and the database.
+def perception_rows(
+    engine: Engine, where: Any, chunk_sessions: int = 200
+) -> Iterator[tuple[Any, ...]]:
+    """perception.csv's rows (Python values): one per round of every session, in order.
 
-    Sessions are read ``chunk_sessions`` at a time; for each chunk one query finds
-    the accepted trials and one the answers, on a second connection (the
-    first one is streaming the sessions).
+    From each session's plan and the database. Sessions are read
+    ``chunk_sessions`` at a time; for each chunk one query finds the accepted
+    trials and one the answers, on a second connection (the first one is
+    streaming the sessions).
     """
     s, p = _table(StudySession), _table(Participant)
     stmt = (
@@ -736,14 +739,7 @@ def _export_perception(engine: Engine, path: Path, where: Any, chunk_sessions: i
     )
     if where is not None:
         stmt = stmt.where(where)
-    n = 0
-    with (
-        engine.connect() as conn,
-        engine.connect() as lookup,
-        path.open("w", newline="", encoding="utf-8") as f,
-    ):
-        w = csv.writer(f, lineterminator="\n")
-        w.writerow(FILE_COLUMNS["perception.csv"])
+    with engine.connect() as conn, engine.connect() as lookup:
         result = conn.execution_options(stream_results=True, yield_per=chunk_sessions).execute(stmt)
         for part in result.partitions():
             sessions = [
@@ -766,7 +762,7 @@ def _export_perception(engine: Engine, path: Path, where: Any, chunk_sessions: i
             for sid, code, rounds in sessions:
                 for r in rounds:
                     answer = None if r.survey_step is None else answers.get((sid, r.survey_step))
-                    row = (
+                    yield (
                         sid,
                         code,
                         r.round,
@@ -776,11 +772,20 @@ def _export_perception(engine: Engine, path: Path, where: Any, chunk_sessions: i
                         None if r.first_step is None else accepted.get((sid, r.first_step)),
                         None if r.second_step is None else accepted.get((sid, r.second_step)),
                         answer,
-                        r.correct_answer,
+                        str(r.correct_answer),
                         None if answer is None else answer == r.correct_answer,
                     )
-                    w.writerow([format_value(v) for v in row])
-                    n += 1
+
+
+def _export_perception(engine: Engine, path: Path, where: Any) -> int:
+    """perception.csv: one row per round of every session (``perception_rows``)."""
+    n = 0
+    with path.open("w", newline="", encoding="utf-8") as f:
+        w = csv.writer(f, lineterminator="\n")
+        w.writerow(FILE_COLUMNS["perception.csv"])
+        for row in perception_rows(engine, where):
+            w.writerow([format_value(v) for v in row])
+            n += 1
     return n
 
 

@@ -23,7 +23,7 @@ import logging
 import os
 from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Final, Protocol
 
 from sqlalchemy import Engine, inspect
 
@@ -33,6 +33,9 @@ from backend.storage.models import EVENT_COLUMNS, TRIAL_COLUMNS, Trial
 from backend.storage.recorder import Recorder
 from backend.storage.repository import Repository
 from backend.storage.writer import SampleWriter
+
+#: The formats ``export`` writes.
+EXPORT_FORMATS: Final = ("csv", "parquet")
 
 log = logging.getLogger(__name__)
 
@@ -217,14 +220,24 @@ class DatabaseTrialStore:
         return self.writer.flush(self.flush_timeout_s if timeout is None else timeout)
 
     def export(
-        self, out_dir: str | os.PathLike[str], progress: Callable[[str], None] | None = None
+        self,
+        out_dir: str | os.PathLike[str],
+        progress: Callable[[str], None] | None = None,
+        *,
+        fmt: str = "csv",
     ) -> dict[str, int]:
-        """Write every table of the study as CSV, with codebook.csv; rows per file.
+        """Write every table of the study as CSV (or Parquet) with its codebook; rows per file.
 
         Flushes the writer first, so everything recorded so far is exported.
         """
+        if fmt not in EXPORT_FORMATS:
+            raise ValueError(f"export format must be one of {EXPORT_FORMATS}, got {fmt!r}")
         if self.writer is not None:
             self.writer.flush(self.flush_timeout_s)
+        if fmt == "parquet":
+            from backend.storage.export_parquet import export_study_parquet  # noqa: PLC0415
+
+            return export_study_parquet(self.engine, Path(out_dir), progress=progress).rows
         return export_study(self.engine, Path(out_dir), progress=progress).rows
 
     def close(self) -> bool:

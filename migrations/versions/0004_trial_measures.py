@@ -12,7 +12,8 @@ Rows already there are filled from their samples (the rules of
 ``backend.storage.measures``, repeated here so the migration stays as it was
 written): every new measure but ``grasp_success_first_close``, which the
 samples cannot tell (it stays NULL); ``alpha_changes`` is recounted, and
-``alpha_mean``/``alpha_std`` set exactly for a constant alpha. Trials without
+``alpha_mean``/``alpha_std`` set exactly for a constant alpha. Samples marked
+``before_start`` (where that column exists) are left out. Trials without
 samples keep NULL. The downgrade drops the columns; the recounted
 ``alpha_changes`` stay as they are.
 
@@ -116,6 +117,13 @@ def _fill(conn: sa.Connection) -> None:
         ),
         sa.column("grasp_phase"),
     )
+    # Ticks recorded before a trial started (the dial live once armed: ``before_start``,
+    # when the database has that column) are not part of the trial's measures.
+    proper = (
+        sa.column("before_start") == sa.false()
+        if "before_start" in {c["name"] for c in sa.inspect(conn).get_columns("samples")}
+        else sa.true()
+    )
     ids = [int(i) for i in conn.scalars(sa.select(samples.c.trial_id).distinct())]
     for trial_id in sorted(ids):
         stmt = (
@@ -127,7 +135,7 @@ def _fill(conn: sa.Connection) -> None:
                 samples.c.p_tcp_z,
                 samples.c.grasp_phase,
             )
-            .where(samples.c.trial_id == trial_id)
+            .where(samples.c.trial_id == trial_id, proper)
             .order_by(samples.c.tick)
             .execution_options(yield_per=_CHUNK_ROWS)
         )
