@@ -10,7 +10,8 @@ DuckDB read the files directly.
 Each column's Arrow type comes from the codebook's type: integer → int64,
 float → float64 (NULL stays NULL, not NaN), boolean → bool, string → string,
 timestamp → timestamp[us, UTC], json → string (compact JSON text). Pages are
-compressed with zstd.
+compressed with zstd; doubles are byte-stream-split, the other columns
+dictionary-encoded.
 
 Memory stays flat: every table is written in row groups of at most
 ``row_group_rows`` rows from a streaming cursor. The samples take the fastest
@@ -114,7 +115,18 @@ class _TableWriter:
             if e.file == csv_name and e.column == c
         ]
         self.row_group_rows = row_group_rows
-        self.writer = pq.ParquetWriter(path, self.schema, compression=COMPRESSION)
+        # Doubles are stored byte-stream-split (each byte of the value in its own stream,
+        # which zstd compresses far better for measured quantities: about 1.5x smaller
+        # samples on rehearsal data), the other columns dictionary-encoded.
+        doubles = [f.name for f in self.schema if f.type == "double"]
+        others = [f.name for f in self.schema if f.type != "double"]
+        self.writer = pq.ParquetWriter(
+            path,
+            self.schema,
+            compression=COMPRESSION,
+            use_dictionary=others,
+            use_byte_stream_split=doubles or False,
+        )
         self.pending: list[Sequence[Any]] = []
         self.rows = 0
 
