@@ -254,3 +254,20 @@ def test_events_direct(engine):
     ]
     assert events[0].at == at
     assert [e.id for e in repo.list_events(trial_id)] == [second]
+
+
+def test_a_value_outside_its_vocabulary_is_refused_and_nothing_is_stored(engine):
+    repo = Repository(engine)
+    trial_id = new_trial(engine)
+    # grasp_start was in the old codebook, but nothing writes it: it is no event kind.
+    with pytest.raises(ValueError, match=r"not a EventKind.*grasp_phase"):
+        repo.add_event("grasp_start", {}, trial_id=trial_id)
+    with SampleWriter(engine) as writer, pytest.raises(ValueError, match="EventKind"):
+        writer.add_event("grasp_start", {}, trial_id=trial_id)
+    assert repo.list_events() == []
+    with pytest.raises(ValueError, match="alpha_mode"):
+        new_trial(engine, alpha_mode="knob")
+    with pytest.raises(ValueError, match="status"):
+        repo.finish_trial(trial_id, "done")
+    assert [t.id for t in repo.list_trials()] == [trial_id]
+    assert repo.get_trial(trial_id).status == "running"
