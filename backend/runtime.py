@@ -9,6 +9,7 @@ trial is closed as interrupted, the arm stopped, buffers flushed.
 from __future__ import annotations
 
 import logging
+from collections.abc import Collection
 from pathlib import Path
 from typing import Any
 
@@ -125,6 +126,9 @@ class Runtime:
             out["view"] = self.view.stats()
         return out
 
-    def export(self, out_dir: Path) -> dict[str, int]:
-        """Write every table as CSV with its codebook into ``out_dir``; row counts per file."""
-        return self.store.export(out_dir)
+    def export(self, out_dir: Path, files: Collection[str] | None = None) -> dict[str, int]:
+        """Write every table as CSV with its codebook into ``out_dir``; row counts per file.
+
+        ``files`` writes only those files (see ``backend.storage.export.export_study``).
+        """
+        return self.store.export(out_dir, files=files)

@@ -18,7 +18,8 @@ complete:
   position, the answer and whether it was correct.
 - ``events.csv``: every event, the study runner's (step actions, deviations) included.
 - ``samples.csv``: one row per control tick.
-- ``codebook.csv``: one row per column of every file: file, column, type, unit, meaning.
+- ``codebook.csv``: one row per column of every file: file, column, type, unit, meaning,
+  and the ``codebook_version`` (``CODEBOOK_VERSION``) the export was written with.
 
 Memory stays flat whatever the size: every file is written from a streaming
 cursor (rows fetched in chunks), never from a whole table in memory.
@@ -63,7 +64,7 @@ import threading
 import time
 import urllib.parse
 from collections import deque
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Collection, Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -111,6 +112,11 @@ _CSV_BYTES_PER_ROW: Final = 820
 _BUSY_TIMEOUT_MS: Final = 10_000
 #: The smallest SQLite integer: the tick of the type-witness row, sorted before every real tick.
 _WITNESS_TICK: Final = -(2**63)
+
+#: Version of the exported files' columns and their meanings, written in every row of
+#: codebook.csv (``codebook_version``). Raise it whenever a column is added, removed or
+#: changes meaning: ``backend.analysis`` refuses an export whose version it does not know.
+CODEBOOK_VERSION: Final = 1
 
 _CONVENTIONS: Final = (
     "Floats are the shortest decimal that reads back to the identical double. "
@@ -265,7 +271,7 @@ FILE_COLUMNS: Final[dict[str, tuple[str, ...]]] = {
     ),
     "events.csv": EVENT_COLUMNS,
     "samples.csv": SAMPLE_COLUMNS,
-    "codebook.csv": ("file", "column", "type", "unit", "meaning"),
+    "codebook.csv": ("file", "column", "type", "unit", "meaning", "codebook_version"),
 }
 
 _CODE_MEANING: Final = "participant's pseudonymous code (participants.csv code)"
@@ -612,6 +618,14 @@ def _codebook_codebook() -> list[CodebookEntry]:
         _e(f, "type", "string", "", "integer, float, boolean, string, timestamp or json"),
         _e(f, "unit", "string", "", "unit of the values (1 = dimensionless; empty = none)"),
         _e(f, "meaning", "string", "", "what the column holds. " + _CONVENTIONS),
+        _e(
+            f,
+            "codebook_version",
+            "integer",
+            "",
+            "version of the export's columns and meanings (the same in every row); it "
+            "changes whenever a column is added, removed or changes meaning",
+        ),
     ]
 
 
@@ -655,8 +669,12 @@ def export_study(
     progress: Progress | None = None,
     workers: int = 2,
     block_rows: int = 16_384,
+    files: Collection[str] | None = None,
 ) -> ExportResult:
     """Write every file of ``FILE_COLUMNS`` into ``out_dir`` (see the module docstring).
+
+    ``files`` writes only those of them (e.g. all but samples.csv, for an analysis
+    of trial-level data); ``ValueError`` names any that is not an exported file.
 
     ``trial_ids`` limits the export to those trials: trials, samples and
     events of those trials (events outside any trial are then left out), and
@@ -664,6 +682,11 @@ def export_study(
     responses and perception rounds. ``workers`` threads and ``block_rows``
     rows per block tune the SQLite route; ``progress`` gets a line now and then.
     """
+    unknown = sorted(set(files or ()) - set(FILE_COLUMNS))
+    if unknown:
+        raise ValueError(
+            f"not exported files: {', '.join(unknown)} (files: {', '.join(FILE_COLUMNS)})"
+        )
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     result = ExportResult(out_dir=out)
@@ -745,7 +768,8 @@ def export_study(
     }
     assert list(writers) == list(FILE_COLUMNS)
     for name, write in writers.items():
-        timed(name, write)
+        if files is None or name in files:
+            timed(name, write)
     return result
 
 
@@ -1075,7 +1099,7 @@ def _write_codebook(path: Path) -> int:
         w = csv.writer(f, lineterminator="\n")
         w.writerow(FILE_COLUMNS["codebook.csv"])
         for e in CODEBOOK:
-            w.writerow([e.file, e.column, e.type, e.unit, e.meaning])
+            w.writerow([e.file, e.column, e.type, e.unit, e.meaning, CODEBOOK_VERSION])
     return len(CODEBOOK)
 
 

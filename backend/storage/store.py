@@ -21,7 +21,7 @@ import dataclasses
 import datetime as dt
 import logging
 import os
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Collection, Mapping
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -204,15 +204,19 @@ class DatabaseTrialStore:
         return self.writer.flush(self.flush_timeout_s if timeout is None else timeout)
 
     def export(
-        self, out_dir: str | os.PathLike[str], progress: Callable[[str], None] | None = None
+        self,
+        out_dir: str | os.PathLike[str],
+        progress: Callable[[str], None] | None = None,
+        files: Collection[str] | None = None,
     ) -> dict[str, int]:
         """Write every table of the study as CSV, with codebook.csv; rows per file.
 
         Flushes the writer first, so everything recorded so far is exported.
+        ``files`` writes only those files (see ``export_study``).
         """
         if self.writer is not None:
             self.writer.flush(self.flush_timeout_s)
-        return export_study(self.engine, Path(out_dir), progress=progress).rows
+        return export_study(self.engine, Path(out_dir), progress=progress, files=files).rows
 
     def close(self) -> bool:
         """Flush and stop the writer, release the database; False if samples were lost."""

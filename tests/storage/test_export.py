@@ -17,7 +17,13 @@ import pytest
 from sqlalchemy import func, select
 
 from backend.storage.bench import _RssSampler, make_sample_db
-from backend.storage.export import CODEBOOK, FILE_COLUMNS, export_study, samples_copy_sql
+from backend.storage.export import (
+    CODEBOOK,
+    CODEBOOK_VERSION,
+    FILE_COLUMNS,
+    export_study,
+    samples_copy_sql,
+)
 from backend.storage.models import SAMPLE_COLUMNS, Event, SampleRow, Trial
 from backend.storage.repository import Repository
 from backend.storage.rows import sample_row
@@ -88,6 +94,24 @@ def test_export_writes_every_file_with_headers_row_counts_and_a_complete_codeboo
     assert "empty = no input" in meaning[("samples.csv", "input_age")]
     expected_route = {"sqlite": "sqlite-adbc-arrow", "postgresql": "postgresql-copy"}
     assert result.samples_route == expected_route[engine.dialect.name]
+
+
+def test_every_codebook_row_names_the_codebook_version(engine, tmp_path):
+    export_study(engine, tmp_path)
+    with open(tmp_path / "codebook.csv", newline="", encoding="utf-8") as f:
+        rows = list(csv.DictReader(f))
+    assert rows and {r["codebook_version"] for r in rows} == {str(CODEBOOK_VERSION)}
+
+
+def test_export_of_some_files_writes_only_those(engine, tmp_path):
+    _fill(engine)
+    wanted = [n for n in FILE_COLUMNS if n != "samples.csv"]
+    result = export_study(engine, tmp_path / "out", files=wanted)
+    assert sorted(result.rows) == sorted(wanted)
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == sorted(wanted)
+    with pytest.raises(ValueError, match=r"not exported files: sample\.csv"):
+        export_study(engine, tmp_path / "no", files=["sample.csv"])
+    assert not (tmp_path / "no").exists()
 
 
 def test_exported_values_read_back_exactly(engine, tmp_path):
