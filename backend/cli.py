@@ -2,6 +2,7 @@
 
 ``soalab serve``      the study service: control loop, 3D views, panel, database
 ``soalab export``     every table as CSV with its codebook
+``soalab analyze``    the paper's analyses RQ1-RQ6 of an export: report, figures, tables
 ``soalab simulate``   one scripted trial on the MuJoCo twin, summarized
 ``soalab plan``       the study plan a participant with a given seed gets
 ``soalab bench loop`` the 500 Hz real-time loop's timing
@@ -243,6 +244,54 @@ def _cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _stderr(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def _default_report_dir(export: Path) -> Path:
+    """``<export>-report`` beside the export folder or zip."""
+    stem = export.name[: -len(".zip")] if export.name.endswith(".zip") else export.name
+    return export.with_name(f"{stem}-report")
+
+
+def _cmd_analyze(args: argparse.Namespace) -> int:
+    from backend.analysis.run import analyze_export, analyze_store  # noqa: PLC0415
+
+    if (args.export is None) == (args.data_dir is None):
+        raise ValueError("give either --export DIR (or ZIP) or --data-dir D")
+    if args.export is not None:
+        out = args.out or _default_report_dir(args.export)
+        results = analyze_export(args.export, out, progress=_stderr)
+    else:
+        from backend.storage.store import DatabaseTrialStore  # noqa: PLC0415
+
+        settings = _settings(data_dir=args.data_dir)
+        out = args.out or settings.data_dir / "analysis"
+        store = DatabaseTrialStore.open(settings.resolved_database_url, writer=False)
+        try:
+            results = analyze_store(store, out, progress=_stderr, source=store.label)
+        finally:
+            store.close()
+    print(f"report: {Path(out) / 'report.html'}")
+    print(f"results: {Path(out) / 'results.json'}")
+    if args.json:
+        print(json.dumps(results, ensure_ascii=False, allow_nan=False))
+    return 0
+
+
+def _cmd_bench_analyze(args: argparse.Namespace) -> int:
+    from backend.analysis.bench import bench_analyze  # noqa: PLC0415
+
+    figures = bench_analyze(
+        participants=args.participants,
+        repeat=args.repeat,
+        keep=args.keep,
+        progress=lambda msg: print(msg, flush=True),
+    )
+    _emit(figures, "bench analyze", args.json)
+    return 0
+
+
 def _cmd_bench_export(args: argparse.Namespace) -> int:
     from backend.storage.bench import bench_export  # noqa: PLC0415
 
@@ -327,6 +376,24 @@ def build_parser() -> argparse.ArgumentParser:
     export.add_argument("--data-dir", type=Path, default=None, help="default ./data")
     export.set_defaults(func=_cmd_export)
 
+    analyze = sub.add_parser(
+        "analyze", help="the paper's analyses RQ1-RQ6 of an export: report, figures, tables"
+    )
+    analyze.add_argument(
+        "--export", type=Path, default=None, help="export folder or zip (CSV or Parquet)"
+    )
+    analyze.add_argument(
+        "--data-dir", type=Path, default=None, help="export this study database, then analyse it"
+    )
+    analyze.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="report folder (default: <export>-report, or <data-dir>/analysis)",
+    )
+    analyze.add_argument("--json", action="store_true", help="last stdout line: results.json")
+    analyze.set_defaults(func=_cmd_analyze)
+
     sim = sub.add_parser("simulate", help="one scripted trial on the twin")
     trial_args(sim, alpha_help="fixed alpha in [0, 1]; default: the participant's dial")
     sim.add_argument("--dial", action="store_true", help="the participant turns the dial")
@@ -363,6 +430,14 @@ def build_parser() -> argparse.ArgumentParser:
     bexp.add_argument("--repeat", type=_positive(int), default=1)
     bexp.add_argument("--json", action="store_true", help="last stdout line: one JSON object")
     bexp.set_defaults(func=_cmd_bench_export)
+    ban = bench.add_parser(
+        "analyze", help="soalab analyze on a synthetic study (time and peak memory)"
+    )
+    ban.add_argument("--participants", type=_positive(int), default=24)
+    ban.add_argument("--repeat", type=_positive(int), default=3)
+    ban.add_argument("--keep", type=Path, default=None, help="keep the export and report here")
+    ban.add_argument("--json", action="store_true", help="last stdout line: one JSON object")
+    ban.set_defaults(func=_cmd_bench_analyze)
     bwr = bench.add_parser("writer", help="the sample writer's sustained rate and commit lag")
     bwr.add_argument("--seconds", type=_positive(float), default=5.0)
     bwr.add_argument("--rate", type=_positive(float), default=500.0, help="sample rate, Hz")
