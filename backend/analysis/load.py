@@ -236,7 +236,7 @@ def load_export(path: str | os.PathLike[str]) -> Export:
                 for c in (*REQUIRED_COLUMNS[table], *OPTIONAL_COLUMNS.get(table, ()))
                 if c in header
             ]
-            tables[table] = source.read(name, fmt, wanted)
+            tables[table] = source.read(name, fmt, wanted)[wanted]  # one order, any format
             formats[table] = fmt
             if table == "codebook":
                 version = _codebook_version(tables[table], name)
