@@ -113,15 +113,15 @@ def select(export: Export) -> Selection:
     soa_off_plan = soa[~on_plan].groupby(["session_id", "round"]).ngroups
     soa = soa[on_plan].copy()
 
-    wide = soa.pivot_table(
-        index=["session_id", "participant_code", "round", "trial_id", "alpha"],
-        columns="item",
-        values="score",
-        aggfunc="first",
-    ).reset_index()
-    complete = wide[[c for c in SOA_ITEMS if c in wide.columns]].notna().sum(axis=1) == len(
-        SOA_ITEMS
+    keys = ["session_id", "participant_code", "round", "trial_id", "alpha"]
+    wide = (
+        soa.pivot_table(index=keys, columns="item", values="score", aggfunc="first")
+        .reindex(columns=list(SOA_ITEMS))
+        .reset_index()
     )
+    if wide.empty:  # no answers at all: the columns still, for the tables
+        wide = pd.DataFrame(columns=[*keys, *SOA_ITEMS], dtype=float)
+    complete = wide[list(SOA_ITEMS)].notna().sum(axis=1) == len(SOA_ITEMS)
     incomplete_rounds = int((~complete).sum())
     points = wide[complete].copy()
     points["soa_mean"] = points[list(SOA_ITEMS)].mean(axis=1)
