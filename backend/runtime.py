@@ -126,6 +126,17 @@ class Runtime:
             out["view"] = self.view.stats()
         return out
 
+    def analyze(self, out_dir: Path) -> dict[str, Any]:
+        """The paper's analyses of the database (``backend.analysis``) into ``out_dir``.
+
+        The trial-level files are exported to a temporary folder (no samples) and
+        analysed; the results (results.json's object) are returned.
+        """
+        # Imported on first use: pandas, scipy and matplotlib take seconds to load.
+        from backend.analysis.run import analyze_store  # noqa: PLC0415
+
+        return analyze_store(self.store, out_dir)
+
     def export(self, out_dir: Path, files: Collection[str] | None = None) -> dict[str, int]:
         """Write every table as CSV with its codebook into ``out_dir``; row counts per file.
 

@@ -59,6 +59,27 @@
       window.location.href = $("export").href;
     });
   });
+  // The analysis report shows every alpha too: refused during a blind perception test.
+  // The tab is opened at the click (a later window.open would be blocked as a pop-up).
+  $("analysis").addEventListener("click", (ev) => {
+    ev.preventDefault();
+    const tab = window.open("", "_blank");
+    guarded(async () => {
+      try {
+        const blind = (await api("GET", "/api/sessions")).filter((s) => s.alpha_blind);
+        if (blind.length) {
+          throw new Error(`session ${blind.map((s) => s.id).join(", ")} is in the blind perception ` +
+            "test: analyse after it, or unblind the session (with a reason) first");
+        }
+      } catch (err) {
+        if (tab) tab.close();
+        throw err;
+      }
+      say("analysing the study: the report opens in a new tab", true);
+      if (tab) tab.location.href = $("analysis").href;
+      else window.location.href = $("analysis").href;
+    });
+  });
   $("reset").addEventListener("click", () => guarded(async () => {
     const spec = selectedSpec();
     await api("POST", "/api/scene/reset", { task: spec.task, goal: spec.goal });

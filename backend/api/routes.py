@@ -1,4 +1,5 @@
-"""The experimenter's HTTP API: health, live state, trials, scene, e-stop, export, mappings."""
+"""The experimenter's HTTP API: health, live state, trials, scene, e-stop, export, analysis,
+mappings."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from pathlib import Path
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, HTTPException, Query, Request, status
-from fastapi.responses import FileResponse, Response
+from fastapi.responses import FileResponse, HTMLResponse, Response
 from starlette.background import BackgroundTask
 
 from backend.api.access import COOKIE_NAME, is_experimenter, policy_of, require_experimenter
@@ -224,6 +225,22 @@ def export(rt: RuntimeDep) -> FileResponse:
         filename="soalab-export.zip",
         background=BackgroundTask(shutil.rmtree, tmp, ignore_errors=True),
     )
+
+
+@router.get("/analysis", response_class=HTMLResponse)
+def analysis(rt: RuntimeDep) -> HTMLResponse:
+    """The paper's analyses RQ1–RQ6 of the current database: ``report.html`` (self-contained).
+
+    The study's trial-level files are exported (no samples) and analysed in a
+    temporary folder, at normal priority. Refused (409) while a session is in
+    its blind perception test, like the export: the report shows every alpha.
+    """
+    rt.study.refuse_while_blind("the analysis")  # a StudyError: 409 with what to do
+    with tempfile.TemporaryDirectory(prefix="soalab-analysis-") as tmp:
+        out = Path(tmp) / "report"
+        with normal_priority():  # bulk work: below the 3D view and the browser
+            rt.analyze(out)
+        return HTMLResponse((out / "report.html").read_text(encoding="utf-8"))
 
 
 @router.get("/gamepad-mappings")

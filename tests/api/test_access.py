@@ -38,6 +38,7 @@ PROTECTED: list[tuple[str, str, dict[str, Any] | None, int]] = [
     ("GET", "/api/participants", None, 200),
     ("GET", "/api/sessions", None, 200),
     ("GET", "/api/export", None, 200),
+    ("GET", "/api/analysis", None, 200),
     ("POST", "/api/estop", None, 200),
     ("POST", "/api/estop/release", None, 200),
     ("POST", "/api/scene/reset", {"task": "cylinder", "goal": "far"}, 200),

@@ -182,6 +182,16 @@ def test_export_download_is_a_zip_of_csv_and_codebook(client: TestClient):
         assert len(trials) >= 2
 
 
+def test_analysis_is_the_report_of_the_database(client: TestClient):
+    res = client.get("/api/analysis")
+    assert res.status_code == 200, res.text
+    assert res.headers["content-type"].startswith("text/html")
+    html = res.text
+    assert "RQ1" in html and "RQ6" in html and "What was used" in html
+    assert "sqlite:" in html  # the database it analysed
+    assert "<img" not in html or "data:image/png;base64," in html  # self-contained
+
+
 def test_loop_stats_explain_missed_ticks_and_collections(client: TestClient):
     """The split of missed ticks and the garbage collections seen while the service runs."""
     gc.collect(0)  # at least one collection since the service started

@@ -459,7 +459,7 @@ def _export_and_plan_wait_for_the_blind_test(client: TestClient) -> None:
     assert listed() == {sid: False}
     skip_to(client, sid, "perception/round-1/trial-1")
     assert listed() == {sid: True}  # what the panel's download button checks
-    for path in ("/api/export", f"/api/participants/{pid}/plan"):
+    for path in ("/api/export", "/api/analysis", f"/api/participants/{pid}/plan"):
         res = client.get(path)
         assert res.status_code == 409, path
         assert f"session {sid} is in the blind perception test" in res.json()["detail"]
@@ -469,3 +469,6 @@ def _export_and_plan_wait_for_the_blind_test(client: TestClient) -> None:
     ok(act(client, sid, "blind"))
     skip_to(client, sid, "final_training/intro")  # past the test: nothing left to hide
     assert client.get("/api/export").status_code == 200
+    report = client.get("/api/analysis")
+    assert report.status_code == 200
+    assert report.headers["content-type"].startswith("text/html")
