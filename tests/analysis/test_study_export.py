@@ -238,3 +238,14 @@ def test_the_command_analyses_a_data_dir(tmp_path, capsys):
     assert res["rq5"]["reason"].startswith("not enough data")
     assert res["rq1"]["by_delta"][0]["n"] == 1
     assert (tmp_path / "analysis" / "report.html").exists()
+
+
+def test_bench_analyze_reports_time_and_memory_of_a_run(tmp_path):
+    from backend.analysis.bench import bench_analyze  # noqa: PLC0415
+
+    figures = bench_analyze(participants=2, repeat=1, keep=tmp_path)
+    assert (figures["participants"], figures["runs"], figures["participants_analysed"]) == (2, 1, 2)
+    assert figures["trials"] > 31  # one complete session (31 trials) and one incomplete
+    assert figures["wall_s_median"] > 0 and figures["peak_rss_mb_max"] > 20
+    assert isinstance(figures["within_targets"], bool)  # the targets are printed, not asserted
+    assert (tmp_path / "report" / "report.html").exists()

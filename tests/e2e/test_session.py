@@ -1,4 +1,4 @@
-"""A whole participant session, from enrolment to export, in the real panel and tablet.
+"""A whole participant session, from enrolment to export and analysis, in the real panel and tablet.
 
 The server runs in rehearsal mode: the scripted participant drives every trial
 on the twin, on a clock 8x faster than real time. The experimenter's part is
@@ -25,6 +25,7 @@ import httpx
 import pytest
 from playwright.sync_api import Browser, Page
 
+from backend.analysis.run import analyze_export
 from backend.study.plan import draw_plan
 from tests.e2e.conftest import Server, start_server
 
@@ -88,7 +89,9 @@ def _answer_tablet(tablet: Page, answered: Counter[str], shots: set[str]) -> Non
     answered[inst] += 1
 
 
-def test_a_whole_session_from_enrolment_to_export(rehearsal_server: Server, browser: Browser):
+def test_a_whole_session_from_enrolment_to_export(
+    rehearsal_server: Server, browser: Browser, tmp_path: Path
+):
     srv = rehearsal_server
     plan = draw_plan(SEED)
     panel = browser.new_page(viewport={"width": 1500, "height": 1000})
@@ -229,3 +232,30 @@ def test_a_whole_session_from_enrolment_to_export(rehearsal_server: Server, brow
         "events.csv",
         "samples.csv",
     } <= files
+
+    # The analysis of this export: one participant, every SoA answer the same (4), so the
+    # tests have not enough data, and the rest is the plan's.
+    archive = tmp_path / "export.zip"
+    archive.write_bytes(res.content)
+    results = analyze_export(archive, tmp_path / "report")
+    assert results["participants"] == 1
+    assert [r["n"] for r in results["rq1"]["by_delta"]] == [1, 1, 1, 1, 1]
+    assert sum(r["correct"] for r in results["rq1"]["by_delta"]) == sum(
+        r.correct_answer == "first" for r in plan.perception_rounds
+    )
+    for item in ("obey", "control", "intended", "movement"):
+        entry = results["rq2"]["items"][item]
+        assert [a["n"] for a in entry["by_alpha"]] == [1, 1, 1, 1, 1]
+        assert entry["kruskal"]["H"] is None
+        assert entry["kruskal"]["reason"].startswith("not enough data")
+    assert results["rq3"]["reason"].startswith("not enough data")  # the SoA mean is constant
+    assert results["rq5"]["trials"] == results["rq6"]["trials"] == 8
+    assert results["what_was_used"]["sessions"] == {"complete": 1, "incomplete": 0}
+
+    # The panel's Analysis: the report of the database, in a new tab.
+    with panel.context.expect_page(timeout=120_000) as opened:
+        panel.get_by_test_id("analysis").click()
+    report = opened.value
+    report.wait_for_load_state(timeout=120_000)
+    report.get_by_text("What was used").wait_for(timeout=120_000)
+    assert "RQ6" in report.content()
