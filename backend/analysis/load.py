@@ -25,7 +25,10 @@ import pandas as pd
 
 #: Codebook versions this analysis knows, with what changed in each.
 KNOWN_CODEBOOK_VERSIONS: Final[dict[int, str]] = {
-    1: "the first versioned export (trial measures of the study's first round)",
+    1: (
+        "the first versioned export: alpha changes counted as a person makes them, alpha_std "
+        "exactly 0 when constant, the path until the grasp, alpha start/min/max/final"
+    ),
 }
 
 #: The files the analysis reads, with the columns each must have (every codebook version).
