@@ -194,6 +194,22 @@ def test_each_figure_shows_the_library_values(study, direct):
             assert sorted(map(tuple, got.round(12))) == sorted(map(tuple, want.round(12)))
 
 
+def test_a_parquet_export_gives_the_same_results(study, tmp_path):
+    from backend.storage.export_parquet import export_study_parquet  # noqa: PLC0415
+
+    _, export, _, results = study
+    engine = make_engine(f"sqlite:///{export.parent / 'soalab.db'}")
+    try:
+        written = export_study_parquet(engine, tmp_path / "pq")
+    finally:
+        engine.dispose()
+    assert "trials.parquet" in written.rows and not list((tmp_path / "pq").glob("*.csv"))
+    got = analyze_export(tmp_path / "pq", tmp_path / "report")
+    assert set(got["meta"]["formats"].values()) == {"parquet"}
+    strip = lambda r: {k: v for k, v in r.items() if k != "meta"}  # noqa: E731
+    assert strip(got) == strip(results)
+
+
 def test_the_report_embeds_every_figure(study):
     _, _, report, results = study
     html = (report / "report.html").read_text(encoding="utf-8")
