@@ -6,7 +6,9 @@ exports (every file; samples.csv holds only its header, as the analysis never
 reads it). Then ``soalab analyze --export ... --json`` runs ``repeat`` times as
 its own process, as a researcher runs it: the wall time of each run (imports
 included) and its peak resident memory (``wait4``'s ``ru_maxrss``) are
-reported as the median and the worst. Targets: ≤ 10 s and ≤ 500 MB.
+reported as the median and the worst, with its CPU time (user + system: on a
+host shared with other work the wall time is mostly waiting) and the host's
+load average. Targets: ≤ 10 s and ≤ 500 MB.
 """
 
 from __future__ import annotations
@@ -26,8 +28,8 @@ TARGET_S: Final = 10.0
 TARGET_MB: Final = 500.0
 
 
-def _run_analyze(export: Path, out: Path) -> tuple[float, float, dict[str, Any]]:
-    """(wall s, peak RSS MB, results) of one ``soalab analyze`` process."""
+def _run_analyze(export: Path, out: Path) -> tuple[float, float, float, dict[str, Any]]:
+    """(wall s, CPU s, peak RSS MB, results) of one ``soalab analyze`` process."""
     cmd = [sys.executable, "-m", "backend.cli", "analyze", "--export", str(export)]
     cmd += ["--out", str(out), "--json"]
     with tempfile.TemporaryFile() as stdout, tempfile.TemporaryFile() as stderr:
@@ -44,7 +46,8 @@ def _run_analyze(export: Path, out: Path) -> tuple[float, float, dict[str, Any]]
                 f"soalab analyze failed ({proc.returncode}): {stderr.read().decode()[-2000:]}"
             )
         results = json.loads(stdout.read().decode().strip().splitlines()[-1])
-    return wall, usage.ru_maxrss / 1024, results  # ru_maxrss: kB on Linux
+    cpu = usage.ru_utime + usage.ru_stime
+    return wall, cpu, usage.ru_maxrss / 1024, results  # ru_maxrss: kB on Linux
 
 
 def bench_analyze(
@@ -80,13 +83,14 @@ def bench_analyze(
             say(f"exported: {rows['trials.csv']} trials, {rows['survey_responses.csv']} answers")
         finally:
             engine.dispose()
-        walls, peaks = [], []
+        walls, cpus, peaks = [], [], []
         results: dict[str, Any] = {}
         for i in range(repeat):
-            wall, peak_mb, results = _run_analyze(export, root / "report")
+            wall, cpu, peak_mb, results = _run_analyze(export, root / "report")
             walls.append(wall)
+            cpus.append(cpu)
             peaks.append(peak_mb)
-            say(f"run {i + 1}/{repeat}: {wall:.2f} s, peak RSS {peak_mb:.0f} MB")
+            say(f"run {i + 1}/{repeat}: {wall:.2f} s ({cpu:.2f} s CPU), peak RSS {peak_mb:.0f} MB")
     return {
         "participants": study.participants,
         "trials": rows["trials.csv"],
@@ -94,6 +98,9 @@ def bench_analyze(
         "runs": repeat,
         "wall_s_median": statistics.median(walls),
         "wall_s_max": max(walls),
+        "cpu_s_median": statistics.median(cpus),
+        "cpu_s_max": max(cpus),
+        "load_avg_1min": os.getloadavg()[0],
         "peak_rss_mb_median": statistics.median(peaks),
         "peak_rss_mb_max": max(peaks),
         "target_wall_s": TARGET_S,
