@@ -22,7 +22,8 @@ complete:
   values (the vocabulary of a categorical column). It is generated: from the models'
   column ``info`` (``backend.storage.models``), the vocabularies
   (``backend.vocabulary``) and the instruments, and here only for the columns the
-  export derives (participant codes, demographics, perception rounds).
+  export derives (participant codes, demographics, perception rounds). Every row also
+  holds the ``codebook_version`` (``CODEBOOK_VERSION``) the export was written with.
 
 Memory stays flat whatever the size: every file is written from a streaming
 cursor (rows fetched in chunks), never from a whole table in memory.
@@ -68,7 +69,7 @@ import threading
 import time
 import urllib.parse
 from collections import deque
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Collection, Iterable, Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -119,6 +120,11 @@ _CSV_BYTES_PER_ROW: Final = 820
 _BUSY_TIMEOUT_MS: Final = 10_000
 #: The smallest SQLite integer: the tick of the type-witness row, sorted before every real tick.
 _WITNESS_TICK: Final = -(2**63)
+
+#: Version of the exported files' columns and their meanings, written in every row of
+#: codebook.csv (``codebook_version``). Raise it whenever a column is added, removed or
+#: changes meaning: ``backend.analysis`` refuses an export whose version it does not know.
+CODEBOOK_VERSION: Final = 1
 
 _CONVENTIONS: Final = (
     "Floats are the shortest decimal that reads back to the identical double. "
@@ -221,7 +227,15 @@ FILE_COLUMNS: Final[dict[str, tuple[str, ...]]] = {
     ),
     "events.csv": EVENT_COLUMNS,
     "samples.csv": SAMPLE_COLUMNS,
-    "codebook.csv": ("file", "column", "type", "unit", "meaning", "values"),
+    "codebook.csv": (
+        "file",
+        "column",
+        "type",
+        "unit",
+        "meaning",
+        "values",
+        "codebook_version",
+    ),
 }
 
 _CODE_MEANING: Final = "participant's pseudonymous code (participants.csv code)"
@@ -362,6 +376,14 @@ def _codebook_codebook() -> list[CodebookEntry]:
             "every value a categorical column may hold, separated by |; empty for "
             "the other columns",
         ),
+        _e(
+            f,
+            "codebook_version",
+            "integer",
+            "",
+            "version of the export's columns and meanings (the same in every row); it "
+            "changes whenever a column is added, removed or changes meaning",
+        ),
     ]
 
 
@@ -405,8 +427,12 @@ def export_study(
     progress: Progress | None = None,
     workers: int = 2,
     block_rows: int = 16_384,
+    files: Collection[str] | None = None,
 ) -> ExportResult:
     """Write every file of ``FILE_COLUMNS`` into ``out_dir`` (see the module docstring).
+
+    ``files`` writes only those of them (e.g. all but samples.csv, for an analysis
+    of trial-level data); ``ValueError`` names any that is not an exported file.
 
     ``trial_ids`` limits the export to those trials: trials, samples and
     events of those trials (events outside any trial are then left out), and
@@ -414,6 +440,11 @@ def export_study(
     responses and perception rounds. ``workers`` threads and ``block_rows``
     rows per block tune the SQLite route; ``progress`` gets a line now and then.
     """
+    unknown = sorted(set(files or ()) - set(FILE_COLUMNS))
+    if unknown:
+        raise ValueError(
+            f"not exported files: {', '.join(unknown)} (files: {', '.join(FILE_COLUMNS)})"
+        )
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     result = ExportResult(out_dir=out)
@@ -495,7 +526,8 @@ def export_study(
     }
     assert list(writers) == list(FILE_COLUMNS)
     for name, write in writers.items():
-        timed(name, write)
+        if files is None or name in files:
+            timed(name, write)
     return result
 
 
@@ -830,7 +862,9 @@ def _write_codebook(path: Path) -> int:
         w = csv.writer(f, lineterminator="\n")
         w.writerow(FILE_COLUMNS["codebook.csv"])
         for e in CODEBOOK:
-            w.writerow([e.file, e.column, e.type, e.unit, e.meaning, "|".join(e.values)])
+            w.writerow(
+                [e.file, e.column, e.type, e.unit, e.meaning, "|".join(e.values), CODEBOOK_VERSION]
+            )
     return len(CODEBOOK)
 
 

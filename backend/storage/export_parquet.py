@@ -26,7 +26,7 @@ import datetime as dt
 import math
 import os
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Collection, Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Final
@@ -36,6 +36,7 @@ from sqlalchemy import Engine, select
 from backend.storage.db import json_dumps
 from backend.storage.export import (
     CODEBOOK,
+    CODEBOOK_VERSION,
     FILE_COLUMNS,
     ExportResult,
     Progress,
@@ -241,13 +242,21 @@ def export_study_parquet(
     workers: int = 2,
     block_rows: int = 65_536,
     row_group_rows: int = 65_536,
+    files: Collection[str] | None = None,
 ) -> ExportResult:
     """Write every exported file as Parquet into ``out_dir`` (see the module docstring).
+
+    ``files`` (CSV names, e.g. ``trials.csv``) writes only those, as ``export_study``'s does.
 
     ``trial_ids`` limits the export as ``export_study``'s does. ``block_rows``
     samples per block (and row group) on the SQLite route; other tables are
     written in row groups of ``row_group_rows``.
     """
+    unknown = sorted(set(files or ()) - set(FILE_COLUMNS))
+    if unknown:
+        raise ValueError(
+            f"not exported files: {', '.join(unknown)} (files: {', '.join(FILE_COLUMNS)})"
+        )
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     result = ExportResult(out_dir=out)
@@ -285,7 +294,8 @@ def export_study_parquet(
         w = _TableWriter(p, "codebook.csv", rg)
         try:
             w.add(
-                (e.file, e.column, e.type, e.unit, e.meaning, "|".join(e.values)) for e in CODEBOOK
+                (e.file, e.column, e.type, e.unit, e.meaning, "|".join(e.values), CODEBOOK_VERSION)
+                for e in CODEBOOK
             )
         finally:
             n = w.close()
@@ -314,6 +324,8 @@ def export_study_parquet(
     }
     assert list(writers) == list(FILE_COLUMNS)
     for csv_name, write in writers.items():
+        if files is not None and csv_name not in files:
+            continue
         name = parquet_name(csv_name)
         t0 = time.perf_counter()
         part = out / f"{name}.part"

@@ -21,7 +21,7 @@ import dataclasses
 import datetime as dt
 import logging
 import os
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Collection, Mapping
 from pathlib import Path
 from typing import Any, Final, Protocol
 
@@ -224,11 +224,13 @@ class DatabaseTrialStore:
         out_dir: str | os.PathLike[str],
         progress: Callable[[str], None] | None = None,
         *,
+        files: Collection[str] | None = None,
         fmt: str = "csv",
     ) -> dict[str, int]:
         """Write every table of the study as CSV (or Parquet) with its codebook; rows per file.
 
         Flushes the writer first, so everything recorded so far is exported.
+        ``files`` writes only those files (see ``export_study``).
         """
         if fmt not in EXPORT_FORMATS:
             raise ValueError(f"export format must be one of {EXPORT_FORMATS}, got {fmt!r}")
@@ -237,8 +239,10 @@ class DatabaseTrialStore:
         if fmt == "parquet":
             from backend.storage.export_parquet import export_study_parquet  # noqa: PLC0415
 
-            return export_study_parquet(self.engine, Path(out_dir), progress=progress).rows
-        return export_study(self.engine, Path(out_dir), progress=progress).rows
+            return export_study_parquet(
+                self.engine, Path(out_dir), progress=progress, files=files
+            ).rows
+        return export_study(self.engine, Path(out_dir), progress=progress, files=files).rows
 
     def close(self) -> bool:
         """Flush and stop the writer, release the database; False if samples were lost."""
