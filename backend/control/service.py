@@ -407,7 +407,7 @@ class ControlService:
         Only an absolute dial can be off: it must read within
         ``DIAL_START_TOLERANCE`` of the trial's initial alpha.
         """
-        if spec.alpha_mode != "dial" or self.rehearsal:
+        if spec.alpha_mode != AlphaMode.DIAL or self.rehearsal:
             return None
         dial = self.hub.dial_status()
         if not dial.absolute or dial.reading is None:
@@ -563,7 +563,7 @@ class ControlService:
     def _arm_now(self, spec: TrialSpec, owner: int | None) -> _ArmedTrial:
         """Arm ``spec``'s trial (on the control thread): scene, alpha, dial, pre-start record."""
         self._setup_scene(spec.task, spec.goal)
-        fixed = spec.alpha if spec.alpha_mode == "fixed" else None
+        fixed = spec.alpha if spec.alpha_mode == AlphaMode.FIXED else None
         self.loop.set_alpha_mode(fixed, spec.alpha)
         if fixed is None:
             self.hub.reset_dial(spec.alpha)
