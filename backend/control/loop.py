@@ -38,7 +38,7 @@ from backend.control.arbitration import (
 from backend.control.limits import Workspace, clamp_speed3, clamp_to_workspace3, is_stale
 from backend.control.sample import Sample
 from backend.inputs.joystick import DEFAULT_DEADZONE, joystick_to_velocity3
-from backend.inputs.state import InputSource, InputState
+from backend.inputs.state import InputSource, InputState, input_problem
 from backend.robots.base import Robot
 from backend.stats import percentiles
 from backend.storage.recorder import Recorder
@@ -230,6 +230,11 @@ class ControlLoop:
     called with every sample after it is recorded (the scripted participant
     perceives the arm through it). ``latest`` holds the newest sample for
     readers on other threads (the 3D view); it is replaced, never mutated.
+
+    Whatever the source returns that is not a valid ``InputState`` (or None) is
+    refused: the tick treats it as no input (zero command, recorded as stale
+    input) and ``on_input_refused(t, reason)`` is called, with a warning logged,
+    once at the start of each run of consecutive refused reads, not per tick.
     """
 
     def __init__(
@@ -242,6 +247,7 @@ class ControlLoop:
         config: LoopConfig | None = None,
         clock: Clock | None = None,
         on_tick: Callable[[Sample], None] | None = None,
+        on_input_refused: Callable[[float, str], None] | None = None,
     ) -> None:
         self.robot = robot
         self.inputs = inputs
@@ -249,6 +255,7 @@ class ControlLoop:
         self.config = config or LoopConfig()
         self.clock: Clock = clock or SimulatedClock()
         self.on_tick = on_tick
+        self.on_input_refused = on_input_refused
         self.p_goal = np.array(p_goal, dtype=float).reshape(3)
         self.latest: Sample | None = None
         self.timing = TickTiming()
@@ -264,6 +271,13 @@ class ControlLoop:
         self._a_user: Vec3 = _ZERO_VEC
         self._a_user_input: InputState | None = None
         self._a_user_config: LoopConfig | None = None
+        # The newest input object found valid: a source's input is checked once, when new.
+        self._checked_input: InputState | None = None
+        self._refusing = False
+        #: Ticks whose input was refused (not a valid InputState), since construction.
+        self.refused_ticks = 0
+        #: Runs of consecutive refused reads (each one warned about once).
+        self.refused_episodes = 0
         self._stop = threading.Event()
         #: While True (the emergency stop), every tick commands zero and no grasp starts.
         self.halted = False
@@ -311,6 +325,23 @@ class ControlLoop:
         inp = self.inputs.read(t)
         state = self.robot.read_state()
         t1 = time.perf_counter_ns()
+
+        refusal: str | None = None
+        if inp is not None and inp is not self._checked_input:
+            # A new object from the source (a few per second from a person): check it once.
+            refusal = input_problem(inp)
+            if refusal is None:
+                self._checked_input = inp
+            else:
+                inp = None  # refused: as if there were no input at all
+                self.refused_ticks += 1
+        report_refusal = refusal is not None and not self._refusing
+        self._refusing = refusal is not None
+        if report_refusal:
+            self.refused_episodes += 1
+            log.warning(
+                "input refused at t=%.3f s (%s): treated as no input, the arm stops", t, refusal
+            )
 
         input_age = math.inf if inp is None else t - inp.t_read
         stale = is_stale(input_age, cfg.input_timeout_s)
@@ -392,6 +423,8 @@ class ControlLoop:
         timing = self.timing
         timing.read_ns, timing.decide_ns = t1 - t0, t2 - t1
         timing.command_ns, timing.record_ns = t3 - t2, t4 - t3
+        if report_refusal and refusal is not None and self.on_input_refused is not None:
+            self.on_input_refused(t, refusal)
         if self.on_tick is not None:
             self.on_tick(sample)
         return sample

@@ -215,6 +215,7 @@ class ControlService:
             config=config or LoopConfig(rate_hz=robot.control_rate_hz),
             clock=self.clock,
             on_tick=self._on_tick,
+            on_input_refused=self._input_refused,
         )
         #: The process's garbage collections while the loop runs (they hold the GIL).
         self.gc_watch = GcWatch(warn_after_s=self.loop.config.period_s)
@@ -514,6 +515,16 @@ class ControlService:
                 add(kind, trial_id=tid, t=s.t, detail={"phase": s.grasp_phase})
         if s.grasp_phase in ("succeeded", "failed"):
             self._end_trial_now("ok", s.grasp_phase == "succeeded")
+
+    def _input_refused(self, t: float, reason: str) -> None:
+        # The loop calls this once per run of refused reads (its source returned something
+        # that is not a valid InputState); add_event only enqueues, as the tick requires.
+        self.store.add_event(
+            "input_rejected",
+            trial_id=self._trial_id(),
+            t=t,
+            detail={"client": "control loop", "count": 1, "error": reason},
+        )
 
     def _lease_changed(self, old: str | None, new: str | None, reason: str) -> None:
         self.store.add_event(

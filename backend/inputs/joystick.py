@@ -22,9 +22,14 @@ DEFAULT_DEADZONE = 0.1
 
 
 def apply_deadzone(axis: float, deadzone: float = DEFAULT_DEADZONE) -> float:
-    """Map an axis in [-1, 1] through a deadzone: 0 inside it, rescaled to [-1, 1] outside."""
+    """Map an axis in [-1, 1] through a deadzone: 0 inside it, rescaled to [-1, 1] outside.
+
+    A value that is not a finite number (NaN, +-inf) maps to 0: no motion, never
+    full deflection.
+    """
     magnitude = abs(axis)
-    if magnitude <= deadzone:
+    # Written so that NaN (every comparison False) and inf fall into the zero branch.
+    if not deadzone < magnitude < math.inf:
         return 0.0
     return math.copysign(min(1.0, (magnitude - deadzone) / (1.0 - deadzone)), axis)
 

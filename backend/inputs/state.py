@@ -35,20 +35,38 @@ class InputState:
     t_read: float
 
     def __post_init__(self) -> None:
-        for name in ("x", "y", "twist"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not (
-                isinstance(value, (int, float)) and -1.0 <= value <= 1.0
-            ):
-                raise InvalidInputError(f"joystick axis {name} must be in [-1, 1], got {value!r}")
-        if isinstance(self.alpha, bool) or not (
-            isinstance(self.alpha, (int, float)) and 0.0 <= self.alpha <= 1.0
+        problem = input_problem(self)
+        if problem is not None:
+            raise InvalidInputError(problem)
+
+
+def input_problem(state: object) -> str | None:
+    """Why ``state`` is not a valid ``InputState`` (a sentence naming the field), or None.
+
+    Construction runs this, so an ``InputState`` made the ordinary way is always
+    valid; the control loop runs it again on each *new* object a source hands
+    it (not on every tick), because a source can return anything: an object
+    of another type, or an ``InputState`` built around its constructor (by
+    ``copy``, ``pickle`` or ``object.__new__``) with a NaN in it.
+    """
+    if not isinstance(state, InputState):
+        return f"input must be an InputState, got {type(state).__name__}"
+    for name in ("x", "y", "twist"):
+        value = getattr(state, name, None)
+        if isinstance(value, bool) or not (
+            isinstance(value, (int, float)) and -1.0 <= value <= 1.0
         ):
-            raise InvalidInputError(f"dial alpha must be in [0, 1], got {self.alpha!r}")
-        if not isinstance(self.grasp, bool):
-            raise InvalidInputError(f"grasp must be a boolean, got {self.grasp!r}")
-        if not (isinstance(self.t_read, (int, float)) and math.isfinite(self.t_read)):
-            raise InvalidInputError(f"t_read must be a finite time in s, got {self.t_read!r}")
+            return f"joystick axis {name} must be in [-1, 1], got {value!r}"
+    alpha = getattr(state, "alpha", None)
+    if isinstance(alpha, bool) or not (isinstance(alpha, (int, float)) and 0.0 <= alpha <= 1.0):
+        return f"dial alpha must be in [0, 1], got {alpha!r}"
+    grasp = getattr(state, "grasp", None)
+    if not isinstance(grasp, bool):
+        return f"grasp must be a boolean, got {grasp!r}"
+    t_read = getattr(state, "t_read", None)
+    if isinstance(t_read, bool) or not (isinstance(t_read, (int, float)) and math.isfinite(t_read)):
+        return f"t_read must be a finite time in s, got {t_read!r}"
+    return None
 
 
 class InputSource(Protocol):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -9,9 +10,10 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from backend.inputs.adversarial import unchecked_input_state
 from backend.inputs.joystick import apply_deadzone, joystick_to_velocity, velocity_to_joystick
 from backend.inputs.keyboard import KeyboardInput
-from backend.inputs.state import InputState, InvalidInputError, LatestInput
+from backend.inputs.state import InputState, InvalidInputError, LatestInput, input_problem
 
 axis = st.floats(-1.0, 1.0)
 
@@ -126,3 +128,29 @@ def test_keyboard_refresh_restamps():
     s = kb.read(1.5)
     assert s is not None
     assert (s.twist, s.t_read) == (-1.0, 1.5)
+
+
+@pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
+@pytest.mark.parametrize("deadzone", [0.0, 0.1])
+def test_deadzone_maps_a_non_finite_axis_to_no_motion(value: float, deadzone: float):
+    """A NaN or infinite axis is never full deflection (NaN used to come out as +-1)."""
+    assert apply_deadzone(value, deadzone) == 0.0
+
+
+def test_an_input_state_built_around_its_constructor_is_found_invalid():
+    valid = state(x=0.5, t_read=1.0)
+    assert input_problem(valid) is None
+    assert input_problem(copy.copy(valid)) is None
+    assert "InputState" in str(input_problem({"x": 0.0}))
+    for field, value in [
+        ("x", math.nan),
+        ("twist", math.inf),
+        ("alpha", math.nan),
+        ("grasp", "yes"),
+        ("t_read", math.nan),
+    ]:
+        fields = {"x": 0.0, "y": 0.0, "twist": 0.0, "grasp": False, "alpha": 0.5, "t_read": 0.0}
+        fields[field] = value
+        bad = unchecked_input_state(**fields)  # type: ignore[arg-type]
+        assert type(bad) is InputState
+        assert field in str(input_problem(bad))
