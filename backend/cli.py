@@ -6,6 +6,7 @@
 ``soalab plan``       the study plan a participant with a given seed gets
 ``soalab bench loop`` the 500 Hz real-time loop's timing
 ``soalab bench sim``  a scripted trial as fast as possible (real-time factor)
+``soalab bench limits`` the safety envelope against an adversarial input source
 
 Human-readable figures go to stdout; with ``--json`` the last line of stdout
 is one JSON object with the same figures. Errors are one line on stderr and
@@ -69,6 +70,29 @@ def _cmd_bench_loop(args: argparse.Namespace) -> int:
 def _cmd_bench_sim(args: argparse.Namespace) -> int:
     figures = bench_sim(task=args.task, goal=args.goal, seed=args.seed, alpha=args.alpha)
     _emit(figures, "bench sim", args.json)
+    return 0
+
+
+def _cmd_bench_limits(args: argparse.Namespace) -> int:
+    from backend.bench_limits import bench_limits  # noqa: PLC0415
+
+    print(
+        f"driving the loop and the twin with adversarial input: {args.ticks} ticks, "
+        f"seed {args.seed}, {args.workers} worker(s) ...",
+        flush=True,
+    )
+    figures = bench_limits(
+        args.ticks,
+        seed=args.seed,
+        workers=args.workers,
+        progress=lambda msg: print(msg, flush=True),
+    )
+    examples = figures.pop("examples")
+    if figures["violations"]:
+        print(f"VIOLATIONS: {figures['violations']} {figures['violations_by_kind']}")
+        for e in examples:
+            print(f"  {e}")
+    _emit(figures, "bench limits", args.json)
     return 0
 
 
@@ -356,6 +380,14 @@ def build_parser() -> argparse.ArgumentParser:
     bsim = bench.add_parser("sim", help="one scripted trial as fast as possible")
     trial_args(bsim, alpha_help="fixed alpha; default: the dial")
     bsim.set_defaults(func=_cmd_bench_sim)
+    blim = bench.add_parser(
+        "limits", help="the safety envelope measured under an adversarial input source"
+    )
+    blim.add_argument("--ticks", type=_positive(int), default=100_000)
+    blim.add_argument("--seed", type=int, default=0)
+    blim.add_argument("--workers", type=_positive(int), default=1, help="processes")
+    blim.add_argument("--json", action="store_true", help="last stdout line: one JSON object")
+    blim.set_defaults(func=_cmd_bench_limits)
     bexp = bench.add_parser("export", help="CSV export against sqlite3's own .mode csv")
     bexp.add_argument("--rows", type=_positive(int), default=10_000_000)
     bexp.add_argument("--db", type=Path, default=None, help="reuse or keep this sample database")

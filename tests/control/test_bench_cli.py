@@ -10,6 +10,8 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 
 def _bench(*args: str) -> tuple[str, dict]:
     done = subprocess.run(
@@ -43,3 +45,22 @@ def test_bench_sim_prints_the_real_time_factor():
     _, figures = _bench("sim")
     assert figures["realtime_factor"] == figures["simulated_s"] / figures["wall_s"]
     assert figures["grasp_succeeded"] is True
+
+
+def test_bench_limits_prints_the_envelope_figures_and_a_progress_line():
+    out, figures = _bench("limits", "--ticks", "3000", "--seed", "2")
+    assert "limits: 3000/3000 ticks" in out  # the progress line
+    assert figures["ticks"] == 3000
+    for key in ("max_tcp_speed_m_s", "max_box_excursion_mm", "max_stale_to_stop_ms"):
+        assert isinstance(figures[key], float) and figures[key] >= 0.0, key
+    assert figures["max_tcp_speed_m_s"] > 0.0  # the arm moved, and was measured moving
+    kinds = figures["violations_by_kind"]
+    assert set(kinds) == {"speed", "box", "stale_stop", "stale_command", "stale_brake", "grasp_box"}
+    assert figures["violations"] == sum(kinds.values())
+    assert figures["bounds"] == {
+        "tcp_speed_m_s": pytest.approx(0.105),
+        "box_excursion_mm": 1.0,
+        "stale_to_stop_ms": pytest.approx(102.0),
+    }
+    assert sum(figures["segments"].values()) > 0
+    assert figures["simulated_s"] == pytest.approx(6.0)
