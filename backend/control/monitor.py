@@ -22,9 +22,11 @@ the arm's own motion (the TCP positions the robot reported, never the command):
   than ``box_tolerance_m`` is one violation (counted once per grasp).
 
 Speed and box violations are counted in ticks; stale-stop and grasp violations
-per episode. ``start_episode`` forgets the previous position (after a reset the
-TCP jumps). ``figures`` returns the worst values and the counts as a plain dict;
-``merge_figures`` combines the figures of several monitors (parallel runs).
+per episode; ``violation_episodes_by_kind`` counts runs of consecutive violating
+ticks, and the examples show the first tick of each run. ``start_episode``
+forgets the previous position (after a reset the TCP jumps). ``figures``
+returns the worst values and the counts as a plain dict; ``merge_figures``
+combines the figures of several monitors (parallel runs).
 """
 
 from __future__ import annotations
@@ -82,6 +84,9 @@ class EnvelopeMonitor:
         self.stale_episodes = 0
         self.grasps = 0
         self.violations: dict[str, int] = dict.fromkeys(VIOLATION_KINDS, 0)
+        #: Runs of consecutive violating ticks, by kind (the examples show each run's first).
+        self.violation_episodes: dict[str, int] = dict.fromkeys(VIOLATION_KINDS, 0)
+        self._last_violation_tick: dict[str, int] = {}
         self.examples: list[dict[str, Any]] = []
         self.label = ""
         self._prev: Sample | None = None
@@ -99,16 +104,14 @@ class EnvelopeMonitor:
 
     def _violate(self, kind: str, s: Sample, value: float, segment: str) -> None:
         self.violations[kind] += 1
-        if len(self.examples) < self.max_examples:
-            self.examples.append(
-                {
-                    "kind": kind,
-                    "t": round(s.t, 4),
-                    "value": value,
-                    "at": self.label,
-                    "segment": segment,
-                }
-            )
+        # A run of consecutive violating ticks of one kind is one episode, with one example.
+        if self._last_violation_tick.get(kind) != self.ticks - 1:
+            self.violation_episodes[kind] += 1
+            if len(self.examples) < self.max_examples:
+                self.examples.append(
+                    {"kind": kind, "t": s.t, "value": value, "at": self.label, "segment": segment}
+                )
+        self._last_violation_tick[kind] = self.ticks
 
     def observe(self, s: Sample, segment: str = "") -> None:
         """Check one sample (the next in tick order); ``segment`` labels any violation."""
@@ -198,6 +201,7 @@ class EnvelopeMonitor:
             "max_stale_to_stop_ms": self.max_stale_to_stop_s * 1e3,
             "violations": sum(self.violations.values()),
             "violations_by_kind": dict(self.violations),
+            "violation_episodes_by_kind": dict(self.violation_episodes),
             "max_stale_brake_ms": self.max_stale_brake_s * 1e3,
             "max_stale_to_rest_ms": self.max_stale_to_rest_s * 1e3,
             "max_grasp_box_excursion_mm": self.max_grasp_excursion_m * 1e3,
@@ -228,9 +232,8 @@ def merge_figures(parts: list[dict[str, Any]], max_examples: int = 20) -> dict[s
         raise ValueError("nothing to merge")
     out: dict[str, Any] = {k: max(p[k] for p in parts) for k in _MAX_KEYS}
     out.update({k: sum(p[k] for p in parts) for k in _SUM_KEYS})
-    out["violations_by_kind"] = {
-        k: sum(p["violations_by_kind"][k] for p in parts) for k in VIOLATION_KINDS
-    }
+    for key in ("violations_by_kind", "violation_episodes_by_kind"):
+        out[key] = {k: sum(p[key][k] for p in parts) for k in VIOLATION_KINDS}
     worst_v = max(parts, key=lambda p: p["max_tcp_speed_m_s"])
     worst_x = max(parts, key=lambda p: p["max_box_excursion_mm"])
     out["worst_speed_at"] = worst_v["worst_speed_at"]
@@ -245,6 +248,7 @@ def merge_figures(parts: list[dict[str, Any]], max_examples: int = 20) -> dict[s
             "max_stale_to_stop_ms",
             "violations",
             "violations_by_kind",
+            "violation_episodes_by_kind",
             *_MAX_KEYS[3:],
             "stale_episodes",
             "grasps",

@@ -70,7 +70,8 @@ def test_speed_is_measured_from_the_positions_and_bounded_at_5_percent_over_v_ma
     assert ok["violations"] == 0
     fast = run([moving(k, 0.106) for k in range(10)])
     assert fast["violations_by_kind"]["speed"] == 9  # every tick after the first
-    assert fast["examples"][0]["kind"] == "speed"
+    assert fast["violation_episodes_by_kind"]["speed"] == 1
+    assert [e["kind"] for e in fast["examples"]] == ["speed"]  # one run, one example
 
 
 def test_excursion_is_the_distance_to_the_box_and_bounded_at_1_mm():
