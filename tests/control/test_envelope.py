@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
 from backend.control.loop import ControlLoop, LoopConfig, SimulatedClock
@@ -256,6 +256,9 @@ def sequence_source(
     max_examples=12,
     deadline=None,
     suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
+    # An example is a second or two of simulation: shrinking one took minutes. The failure
+    # message says which bound broke, when and in which segment.
+    phases=[Phase.explicit, Phase.reuse, Phase.generate],
 )
 @given(
     where=st.sampled_from(ALL_GOALS),
