@@ -4,8 +4,8 @@ Damped least squares on the arm's 6x7 site Jacobian (``mj_jacSite`` on the 7 arm
 joints), with the orientation error to a held reference fed back, a null-space
 posture term, joint-speed caps and joint-limit avoidance (both applied by scaling
 the whole joint velocity uniformly, so the TCP keeps its direction), and a joint
-acceleration limit. The result is integrated into joint targets for the Gen3's
-position actuators.
+acceleration limit. The result drives a velocity-level servo written through the
+Gen3's position actuators.
 
 Per control step (``CartesianVelocityController.step``), with ``J`` the 6x7
 Jacobian at the measured configuration (rows: linear, angular; base frame):
@@ -15,24 +15,50 @@ Jacobian at the measured configuration (rows: linear, angular; base frame):
     qdot   = qdot_n + J^T (J J^T + lambda^2 I)^-1 (e - J qdot_n)           (7,) rad/s
     qdot  *= s    (s <= 1: the largest factor meeting the speed caps and limit ramps)
     qdot   = qdot_prev + a * (qdot - qdot_prev)   (a <= 1: acceleration limit)
-    q_ref += qdot * dt;  ctrl = q_ref + (kv / kp) * qdot
     v_commanded = s * v_ee_base    (what the step reports as actually commanded)
 
-``lambda`` grows near singular configurations (adaptive damping on the
-manipulability sqrt(det(J J^T)), read off the Cholesky factor for free).
-``q_ref`` (the integrated joint target) is what the position actuators track; the
-``kv/kp`` lead cancels the actuators' velocity damping so the arm follows the
-moving target without lag. Near a joint limit the speed allowed *into* the limit
-ramps down linearly from the full cap at ``limit_margin + limit_zone`` from the
-limit to zero at ``limit_margin``, so ``q_ref`` never comes closer than
-``limit_margin`` to a limit of the model.
+The servo (why velocity-level): the arm must never move faster than it is told.
+The earlier servo integrated ``qdot`` into joint targets that position actuators
+tracked; whenever the arm lagged (every start, dial jump, reversal) the targets ran
+ahead and the arm caught up faster than commanded (up to 40 % over ``v_max``), and
+against an obstacle the targets wound up and released as a stick-slip. A
+per-joint velocity servo alone still overshoots after direction changes (its joints
+settle at different rates through the coupled inertia, so the TCP leaves the
+straight path between two commands). So the force is chosen for the same
+first-order response in every direction of joint space:
 
-The controller allocates its work arrays once; a step costs about 20 us.
+    qc  = qdot + s_c * (q_ref - q) / T_hold                        (7,) rad/s
+    f   = (M + dt kv) (qc - dq) / tau      =>   dq' = dq + dt / tau * (qc - dq)
+
+(``M`` the joint-space inertia from ``mj_mulM``, ``kv`` the actuators' damping, which
+the implicitfast integrator applies implicitly, ``tau`` ``servo_time_constant_s``).
+It is written as the actuators' ``ctrl = q + (f + kv dq) / kp``, so the actuators'
+force limits still apply. Each joint velocity moves a fixed fraction of the way to
+the command at each step, so the TCP velocity ``J dq`` is a convex mix of the
+commands of the last steps and its speed cannot exceed the largest of them (up to
+the change of ``J`` over ``tau``, contact forces and the actuators' force limits).
+
+``q_ref`` is the held target: where the joints would be under the command alone
+(integrating the model response ``v_model' = v_model + dt / tau (qdot - v_model)``),
+kept within ``windup_rad`` of the measured joints. It holds the pose against loads
+(a held object's weight) through the correction term, whose factor ``s_c`` keeps the
+TCP speed of ``qc`` at most that of ``qdot`` (or ``hold_speed_m_s`` if slower), so
+undoing a disturbance never means a burst above the command. When the arm is blocked
+(pressed on the table), ``q_ref`` stays within ``windup_rad`` of it: nothing winds
+up, and when the arm comes free it moves at the commanded velocity. Near a joint
+limit the speed allowed *into* the limit ramps down linearly from the full cap at
+``limit_margin + limit_zone`` from the limit to zero at ``limit_margin``, so
+``q_ref`` does not come closer than ``limit_margin`` to a limit of the model through
+the command.
+
+The controller allocates its work arrays once; a step costs about 25 us (about
+21 us for the earlier position-target servo).
 """
 
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -64,8 +90,13 @@ class ControllerConfig:
     gain on the orientation error (1/s). ``nullspace_gain_per_s``: pull of the joint
     targets towards the rest posture in the Jacobian's null space (1/s) at speed
     ``nominal_speed_m_s`` and above; it scales with the commanded speed and vanishes
-    when the TCP is told to stand still. ``windup_rad``: how far the joint targets
-    may run ahead of the measured joints (rad) when the arm is blocked.
+    when the TCP is told to stand still. ``windup_rad``: how far the held joint
+    targets may be from the measured joints (rad), e.g. when the arm is blocked.
+    ``servo_time_constant_s``: time constant of the servo's first-order velocity
+    response (s). ``hold_time_constant_s``: time constant of the correction towards
+    the held target (s; at least 4 x the servo's for a response without overshoot).
+    ``hold_speed_m_s``: TCP speed the correction may reach when the command is slower
+    (m/s).
     """
 
     speed_caps_rad_s: tuple[float, ...] = GEN3_SPEED_CAPS_RAD_S
@@ -78,7 +109,10 @@ class ControllerConfig:
     rotation_gain_per_s: float = 10.0
     nullspace_gain_per_s: float = 1.0
     nominal_speed_m_s: float = 0.1
-    windup_rad: float = 0.05
+    windup_rad: float = 0.002
+    servo_time_constant_s: float = 0.008
+    hold_time_constant_s: float = 0.04
+    hold_speed_m_s: float = 0.1
 
 
 class CartesianVelocityController:
@@ -115,8 +149,18 @@ class CartesianVelocityController:
             raise ValueError("the arm joints and actuators must be the model's first 7")
         kp = model.actuator_gainprm[:n, 0]
         kv = -model.actuator_biasprm[:n, 2]
-        #: Velocity lead of the joint targets (s, (7,)): kv / kp of each position actuator.
-        self.lead_s: FloatArray = kv / kp
+        if not (np.all(kp > 0) and np.all(kv >= 0)):
+            raise ValueError("the arm actuators must be position servos (kp > 0, kv >= 0)")
+        if model.opt.integrator != mujoco.mjtIntegrator.mjINT_IMPLICITFAST:
+            raise ValueError("the servo's force law assumes the implicitfast integrator")
+        tau = cfg.servo_time_constant_s
+        self._inv_tau = 1.0 / tau
+        # ctrl = q + c_v * v + c_err * (qc - v) + c_merr * (M (qc - v)), per joint.
+        self._c_v: FloatArray = kv / kp
+        self._c_err: FloatArray = kv * model.opt.timestep / (tau * kp)
+        self._c_merr: FloatArray = 1.0 / (tau * kp)
+        self._inv_hold = 1.0 / cfg.hold_time_constant_s
+        self._hold_speed2 = cfg.hold_speed_m_s**2
 
         limited = model.jnt_limited[jids].astype(bool)
         #: Joint ranges of the model (rad, (7, 2)); +-inf for unlimited joints.
@@ -137,10 +181,24 @@ class CartesianVelocityController:
         self._jacp = self._jac[:3]
         self._jacr = self._jac[3:]
         self._J = self._jac[:, :n]  # view: the arm's columns
+        self._Jp = self._jac[:3, :n]  # view: the arm's linear rows
+        self._err_nv = np.zeros(model.nv)  # velocity error, zero beyond the arm's dofs
+        self._Merr_nv = np.zeros(model.nv)
+        self._err = self._err_nv[:n]
+        self._Merr = self._Merr_nv[:n]
+        self._uw_in = np.zeros((2, n))
+        self._uw_in_t = self._uw_in.T
+        #: The arm's expected joint velocity under the command alone (rad/s, (7,)).
+        self._v_model = np.zeros(n)
+        self._views_of: mujoco.MjData | None = None
+        self._view_tuple = (self._v_model,) * 4
+        self._qn = np.zeros(n)
         self._A = np.zeros((6, 6))
         self._A_diag = self._A.reshape(-1)[::7]  # view of the diagonal
         self._lambda2 = cfg.damping**2
         self._e = np.zeros(6)
+        self._e_lin = self._e[:3]
+        self._e_rot = self._e[3:]
         self._y = np.zeros(6)
         self._quat = np.zeros(4)
         self._quat_neg = np.zeros(4)
@@ -150,8 +208,9 @@ class CartesianVelocityController:
         self.quat_ref: FloatArray = np.array([1.0, 0.0, 0.0, 0.0])
         self.q_ref: FloatArray = np.zeros(n)
         self.q_rest: FloatArray = np.zeros(n)
-        #: Joint velocity command of the last step after all limits (rad/s, (7,)).
-        self.qdot: FloatArray = np.zeros(n)
+        #: Joint velocity command of the last step after all limits (rad/s, (7,)); row 0 of
+        #: a (2, 7) buffer whose row 1 is q_ref - q, for one product with the Jacobian.
+        self.qdot: FloatArray = self._uw_in[0]
         #: TCP velocity the last step commanded after the speed caps and limit ramps:
         #: ``last_scale * v_ee_base`` (m/s, base frame, (3,)); exactly zero for a zero
         #: command. (The acceleration limit smooths how the arm gets there; it is not
@@ -173,9 +232,22 @@ class CartesianVelocityController:
         self.q_rest[:] = self.q_ref if q_rest is None else q_rest
         mujoco.mju_mat2Quat(self.quat_ref, data.site_xmat[self._site_id])
         self.qdot[:] = 0.0
+        self._v_model[:] = data.qvel[:7]
         self.v_commanded[:] = 0.0
         self.last_scale = 1.0
         data.ctrl[:7] = self.q_ref
+
+    def _views(self, data: mujoco.MjData) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """The arm's qpos, qvel, ctrl and the TCP's xmat in ``data`` (views, made once)."""
+        if self._views_of is not data:
+            self._view_tuple = (
+                data.qpos[:7],
+                data.qvel[:7],
+                data.ctrl[:7],
+                data.site_xmat[self._site_id],
+            )
+            self._views_of = data
+        return self._view_tuple
 
     def _limit_scale(self, qd: list[float], ql: list[float], scale: float) -> float:
         """Shrink ``scale`` so each joint's speed into its limit obeys the ramp."""
@@ -207,13 +279,15 @@ class CartesianVelocityController:
             raise ValueError(f"dt={dt} s is too long for the joint-limit ramp")
         sid = self._site_id
         # Orientation error, base frame: rotation vector of quat_ref * conj(quat).
-        mujoco.mju_mat2Quat(self._quat, data.site_xmat[sid])
+        qm, vm, ctrl, xmat = self._views(data)
+        mujoco.mju_mat2Quat(self._quat, xmat)
         mujoco.mju_negQuat(self._quat_neg, self._quat)
         mujoco.mju_mulQuat(self._quat_err, self.quat_ref, self._quat_neg)
         mujoco.mju_quat2Vel(self._rot_err, self._quat_err, 1.0)
         e = self._e
-        e[:3] = v_ee_base
-        np.multiply(self._rot_err, cfg.rotation_gain_per_s, out=e[3:])
+        e_lin = self._e_lin
+        e_lin[:] = v_ee_base
+        np.multiply(self._rot_err, cfg.rotation_gain_per_s, out=self._e_rot)
 
         # A = J J^T + lambda^2 I, Cholesky-factored in place; more damping near singularities.
         mujoco.mj_jacSite(model, data, self._jacp, self._jacr, sid)
@@ -233,10 +307,12 @@ class CartesianVelocityController:
             mujoco.mju_cholFactor(A, 0.0)
 
         # Null-space posture term, proportional to the commanded speed.
-        speed = float(np.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2]))
+        ex, ey, ez = e_lin.tolist()
+        speed = math.sqrt(ex * ex + ey * ey + ez * ez)
         k_null = cfg.nullspace_gain_per_s * min(1.0, speed / cfg.nominal_speed_m_s)
         if k_null > 0.0:
-            qn = self.q_rest - self.q_ref
+            qn = self._qn
+            np.subtract(self.q_rest, self.q_ref, out=qn)
             qn *= k_null
             e -= J @ qn
             mujoco.mju_cholSolve(self._y, A, e)
@@ -278,20 +354,61 @@ class CartesianVelocityController:
         self.last_scale = scale
         qdot = prev  # == self.qdot, the command of this step
 
-        # Integrate the targets. No limit clamp needed: within the ramp a step covers at
-        # most dt * cap / zone (< 2 % at 2 ms) of the room left, so q_ref never passes
-        # lo/hi. Anti-windup: keep the targets within windup_rad of the measured joints
-        # (when the arm is blocked, e.g. pressed on the table, they must not run away).
+        # The servo. Correction towards the held target q_ref (where the arm should be if
+        # nothing but the command acted on it): corr = (q_ref - q) / T_hold, scaled by
+        # s_corr so the TCP speed of qdot + s_corr * corr is at most that of qdot (or
+        # hold_speed_m_s when slower): a disturbance is undone, never by a burst above
+        # the commanded speed.
+        dq_ref = self._uw_in[1]  # row 0 is qdot
+        np.subtract(q, qm, out=dq_ref)
+        ih = self._inv_hold
+        ux, wx, uy, wy, uz, wz = (self._Jp @ self._uw_in_t).ravel().tolist()
+        wx, wy, wz = wx * ih, wy * ih, wz * ih
+        ww = wx * wx + wy * wy + wz * wz
+        s_corr = 1.0
+        if ww > 0.0:
+            uu = ux * ux + uy * uy + uz * uz
+            uw = ux * wx + uy * wy + uz * wz
+            c2 = max(uu, self._hold_speed2)
+            if uu + 2.0 * uw + ww > c2:  # s = 1 too fast: the largest s in [0, 1] that fits
+                s_corr = (-uw + math.sqrt(max(0.0, uw * uw - ww * (uu - c2)))) / ww
+                s_corr = min(1.0, max(0.0, s_corr))
+        # Joint force for a uniform first-order response dv/dt = (qc - v) / tau with
+        # qc = qdot + s_corr * corr (mass matrix M; the actuators' damping kv is taken
+        # implicitly, as the integrator does), written as the position actuators' ctrl:
+        # f = kp (ctrl - q) - kv v = (M + dt kv) (qc - v) / tau, so
+        # ctrl = q + c_v v + c_err (qc - v) + c_merr M (qc - v).
+        err = self._err
         tmp = self._tmp
-        np.multiply(qdot, dt, out=tmp)
-        q += tmp
-        qm = data.qpos[:7]
-        np.subtract(qm, cfg.windup_rad, out=tmp)
-        np.maximum(q, tmp, out=q)
-        np.add(qm, cfg.windup_rad, out=tmp)
-        np.minimum(q, tmp, out=q)
-        np.multiply(self.lead_s, qdot, out=tmp)
-        np.add(q, tmp, out=data.ctrl[:7])
+        np.subtract(qdot, vm, out=err)
+        if s_corr > 0.0:
+            np.multiply(dq_ref, s_corr * ih, out=tmp)
+            err += tmp
+        mujoco.mj_mulM(model, data, self._Merr_nv, self._err_nv)
+        np.multiply(self._c_merr, self._Merr, out=ctrl)
+        np.multiply(self._c_err, err, out=tmp)
+        ctrl += tmp
+        np.multiply(self._c_v, vm, out=tmp)
+        ctrl += tmp
+        ctrl += qm
+
+        # The held target follows the arm's expected motion under the command alone
+        # (v_model: the same first-order response) and stays within windup_rad of the
+        # measured joints: when the arm is blocked (pressed on the table), the target
+        # stays with it and nothing winds up. Within the ramp a step covers at most
+        # dt * cap / zone (< 2 % at 2 ms) of the room left, so the target does not pass
+        # lo/hi through the command.
+        k = dt * self._inv_tau
+        vmod = self._v_model
+        vmod *= 1.0 - k
+        np.multiply(qdot, k, out=tmp)
+        vmod += tmp
+        np.multiply(vmod, dt, out=tmp)
+        dq_ref += tmp
+        w = cfg.windup_rad
+        np.maximum(dq_ref, -w, out=dq_ref)
+        np.minimum(dq_ref, w, out=dq_ref)
+        np.add(qm, dq_ref, out=q)
         np.multiply(v_ee_base, scale, out=self.v_commanded)
         return self.v_commanded
 

@@ -94,6 +94,7 @@ class _Scene:
     arm_qvel: FloatArray
     left_pad_xpos: FloatArray
     right_pad_xpos: FloatArray
+    tcp_vel6: FloatArray  # work buffer of mj_objectVelocity: (angular, linear)
 
 
 def _make_scene(model: mujoco.MjModel, controller_config: ControllerConfig) -> _Scene:
@@ -135,6 +136,7 @@ def _make_scene(model: mujoco.MjModel, controller_config: ControllerConfig) -> _
         arm_qvel=data.qvel[:7],
         left_pad_xpos=data.geom_xpos[left_pad1],
         right_pad_xpos=data.geom_xpos[right_pad1],
+        tcp_vel6=np.zeros(6),
     )
 
 
@@ -248,12 +250,12 @@ class Twin:
 
     def read_all(
         self,
-    ) -> tuple[float, FloatArray, FloatArray, FloatArray, FloatArray, float]:
+    ) -> tuple[float, FloatArray, FloatArray, FloatArray, FloatArray, float, FloatArray]:
         """Everything a control tick reads, in one call (copies).
 
         ``(time s, tcp_position (3,), tcp_quaternion (4,), q (7,), dq (7,),
-        gripper_opening m)``: the same values as the single accessors, at a third
-        of their combined cost.
+        gripper_opening m, tcp_velocity (3,) m/s)``: the same values as the single
+        accessors, at a third of their combined cost.
         """
         s = self._s
         quat = np.empty(4)
@@ -265,7 +267,19 @@ class Twin:
             s.arm_qpos.copy(),
             s.arm_qvel.copy(),
             self.gripper_opening(),
+            self.tcp_velocity(),
         )
+
+    def tcp_velocity(self) -> FloatArray:
+        """Measured TCP linear velocity (m/s, base frame, (3,)); a new array.
+
+        The velocity of the ``tcp`` site from the simulated joint speeds (what a
+        Gen3 reports as its measured tool twist), at the current state.
+        """
+        s = self._s
+        v6 = s.tcp_vel6
+        mujoco.mj_objectVelocity(s.model, s.data, mujoco.mjtObj.mjOBJ_SITE, s.site_id, v6, 0)
+        return v6[3:].copy()
 
     def tcp_rotation(self) -> FloatArray:
         """TCP orientation as a rotation matrix (base frame, (3, 3), columns = TCP axes); a copy."""
@@ -280,7 +294,7 @@ class Twin:
         return self._s.arm_qvel.copy()
 
     def joint_targets(self) -> FloatArray:
-        """Integrated arm joint targets q_ref the position actuators track (rad, (7,)); a copy."""
+        """Held arm joint targets q_ref (rad, (7,); see ``sim.cartesian``); a copy."""
         return self._s.controller.q_ref.copy()
 
     def gripper_opening(self) -> float:
