@@ -361,17 +361,19 @@ class Twin:
         Returns the TCP velocity actually commanded after the joint-speed caps and
         joint-limit avoidance: ``v_ee_base`` scaled by the uniform factor they imposed
         (m/s, base frame, (3,), of the last timestep; exactly zero for a zero command).
-        While a grasp action runs the command is ignored, the grasp advances instead,
-        and the result is zeros.
+        While a grasp action runs the command is ignored and the grasp advances
+        instead; the result is then what the grasp commanded at the last timestep
+        (m/s, base frame), so the record shows the grasp's motion too.
         """
         n = self._substeps.get(dt) or self._count_substeps(dt)
         if self._grasp_phase.running:
+            sent = self._zero3
             for _ in range(n):
                 self._grasp_update()
                 v = self._grasp_v if self._grasp_phase.running else self._zero3
-                self.ik_step(v)
+                sent = self.ik_step(v)
                 self.physics_step()
-            return np.zeros(3)
+            return sent.copy()
         v = self._v
         v[:] = v_ee_base
         if not math.isfinite(v[0] + v[1] + v[2]):

@@ -372,6 +372,7 @@ class ControlLoop:
             a_robot=np.array(a_robot),
             a_out=a_out_arr,
             v_sent=v_sent,
+            v_measured=state.v_tcp_base,
             theta_d=disagreement_angle3(a_out, a_user),
             p_tcp=state.p_tcp,
             quat_tcp=state.quat_tcp,

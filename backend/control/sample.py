@@ -18,7 +18,9 @@ class Sample:  # not frozen: a frozen init costs 4x, at 500 Hz
     frame (x forward, y left, z up). ``a_user``, ``a_robot`` and ``a_out`` are
     TCP velocities in m/s, shape (3,): the user's command, the robot's command,
     and the command sent after arbitration, the goal rule and the safety
-    limits. ``v_sent`` is what the driver reports it actually sent. ``theta_d``
+    limits. ``v_sent`` is what the driver reports it actually sent (during a
+    grasp action too, when the grasp moves the arm); ``v_measured`` is the TCP
+    velocity the robot measured at the start of the tick. ``theta_d``
     is the disagreement angle between ``a_out`` and ``a_user`` (rad; NaN when
     either is zero). Joystick axes and ``alpha`` are as read (the loop's alpha,
     fixed or dial). ``input_age`` is the age of the input used (s; inf when
@@ -37,6 +39,7 @@ class Sample:  # not frozen: a frozen init costs 4x, at 500 Hz
     a_robot: FloatArray
     a_out: FloatArray
     v_sent: FloatArray
+    v_measured: FloatArray
     theta_d: float
     p_tcp: FloatArray
     quat_tcp: FloatArray

@@ -36,7 +36,9 @@ class RobotState:  # not frozen: a frozen init costs 4x, at 500 Hz
     ``t`` is the robot's own clock (s; simulated time on the twin). Positions are
     in the base frame: ``p_tcp`` (m, shape (3,)), ``quat_tcp`` (w, x, y, z, shape
     (4,)); ``q`` (rad, shape (7,)) and ``dq`` (rad/s, shape (7,)) are the arm's
-    joints; ``gripper_opening`` is the distance between the finger pads (m).
+    joints; ``v_tcp_base`` is the TCP's linear velocity as the robot measures it
+    (m/s, base frame, shape (3,)); ``gripper_opening`` is the distance between the
+    finger pads (m).
     """
 
     t: float
@@ -44,6 +46,7 @@ class RobotState:  # not frozen: a frozen init costs 4x, at 500 Hz
     quat_tcp: FloatArray
     q: FloatArray
     dq: FloatArray
+    v_tcp_base: FloatArray
     gripper_opening: float
     grasp_phase: GraspPhase
     grasp_succeeded: bool | None
@@ -94,7 +97,7 @@ class Robot(ABC):
         """Command TCP velocity ``v_ee_base`` (m/s, base frame) for the next ``dt`` seconds.
 
         Returns the velocity actually sent after the driver's limits (shape (3,));
-        zero while a grasp action runs.
+        while a grasp action runs, the grasp's own command (it moves the arm).
         """
         self._require_connection("command_velocity")
         return self._command_velocity(v_ee_base, dt)

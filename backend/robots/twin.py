@@ -48,9 +48,9 @@ class TwinRobot(Robot):
 
     def _read_state(self) -> RobotState:
         twin = self.twin
-        t, p_tcp, quat_tcp, q, dq, opening = twin.read_all()
+        t, p_tcp, quat_tcp, q, dq, opening, v_tcp = twin.read_all()
         return RobotState(
-            t, p_tcp, quat_tcp, q, dq, opening, twin.grasp_phase, twin.grasp_succeeded
+            t, p_tcp, quat_tcp, q, dq, v_tcp, opening, twin.grasp_phase, twin.grasp_succeeded
         )
 
     def _command_velocity(self, v_ee_base: FloatArray, dt: float) -> FloatArray:

@@ -65,7 +65,7 @@ def _base_trial_columns(m: int, seed: int) -> dict[str, np.ndarray]:
         cols[c] = np.clip(np.sin(t * (0.7 + i * 0.3)) + 0.05 * rng.standard_normal(m), -1, 1)
     cols["grasp_button"] = (k % 5000) > 4900
     cols["input_age"] = np.where(k < 10, np.inf, rng.uniform(0, 0.02, m))
-    for v in ("a_user", "a_robot", "a_out", "v_sent"):
+    for v in ("a_user", "a_robot", "a_out", "v_sent", "v_measured"):
         for j, ax in enumerate("xyz"):
             cols[f"{v}_{ax}"] = 0.1 * np.sin(t * (0.5 + j * 0.2) + len(v)) + 1e-3 * (
                 rng.standard_normal(m)
@@ -314,6 +314,7 @@ class _SampleFactory:
                     ("a_robot", 3),
                     ("a_out", 3),
                     ("v_sent", 3),
+                    ("v_measured", 3),
                     ("p_tcp", 3),
                     ("quat_tcp", 4),
                     ("q", 7),
@@ -340,6 +341,7 @@ class _SampleFactory:
             a_robot=a["a_robot"],
             a_out=a["a_out"],
             v_sent=a["v_sent"],
+            v_measured=a["v_measured"],
             theta_d=math.nan if k % 10 == 0 else self.theta[k],
             p_tcp=a["p_tcp"],
             quat_tcp=a["quat_tcp"],

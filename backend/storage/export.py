@@ -218,6 +218,17 @@ def _sample_codebook() -> list[CodebookEntry]:
         ),
         _e(f, "estop", "boolean", "", "the emergency stop was engaged: zero command"),
     ]
+    for ax in "xyz":
+        out.append(
+            _e(
+                f,
+                f"v_measured_{ax}",
+                "float",
+                "m/s",
+                "TCP velocity the robot measured at the start of the tick, base frame, "
+                f"{ax} component; empty in samples recorded before it was recorded",
+            )
+        )
     return out
 
 

@@ -189,7 +189,8 @@ class SampleRow(Base):
     """One control tick of one trial (``backend.control.sample.Sample``, flattened).
 
     Vectors become one column per component (``a_user_x`` ...); ``q1..q7`` and
-    ``dq1..dq7`` are the joint angles (rad) and velocities (rad/s). Float
+    ``dq1..dq7`` are the joint angles (rad) and velocities (rad/s);
+    ``v_measured_x/y/z`` (m/s), added later, come last. Float
     columns are nullable so a non-finite value can be kept as NULL; see the
     module docstring.
     """
@@ -248,6 +249,10 @@ class SampleRow(Base):
     workspace_limited: Mapped[bool] = _b()
     goal_limited: Mapped[bool] = _b()
     estop: Mapped[bool] = _b()
+    # Added by migration 0003 (appended, so after the rest; NULL in older samples).
+    v_measured_x: Mapped[float | None] = _fn()
+    v_measured_y: Mapped[float | None] = _fn()
+    v_measured_z: Mapped[float | None] = _fn()
 
 
 class Event(Base):

@@ -37,6 +37,9 @@ _N_COLUMNS = len(SAMPLE_COLUMNS)
 #: The four velocity vectors (12 floats) and the arm's state (p, quat, q, dq, gripper: 22 floats).
 _VEC = slice(SAMPLE_COLUMNS.index("a_user_x"), SAMPLE_COLUMNS.index("v_sent_z") + 1)
 _BODY = slice(SAMPLE_COLUMNS.index("p_tcp_x"), SAMPLE_COLUMNS.index("gripper_opening") + 1)
+#: The measured TCP velocity (3 floats), appended by a later migration: the last columns.
+_MEASURED = slice(SAMPLE_COLUMNS.index("v_measured_x"), SAMPLE_COLUMNS.index("v_measured_z") + 1)
+assert _MEASURED.stop == len(SAMPLE_COLUMNS)
 assert _VEC.stop == SAMPLE_COLUMNS.index("theta_d")
 
 
@@ -81,6 +84,7 @@ def sample_row(trial_id: int, s: Sample) -> tuple[Any, ...]:
         bool(s.workspace_limited),
         bool(s.goal_limited),
         bool(s.estop),
+        *s.v_measured.tolist(),
     )
     if len(row) != _N_COLUMNS:
         raise ValueError(
@@ -89,7 +93,9 @@ def sample_row(trial_id: int, s: Sample) -> tuple[Any, ...]:
         )
     # One sum tells whether any value is NaN or infinite (a false alarm from an
     # overflowing sum only costs the slow path, which is exact).
-    if math.isfinite(t + alpha + jx + jy + jt + sum(row[_VEC]) + sum(row[_BODY])):
+    if math.isfinite(
+        t + alpha + jx + jy + jt + sum(row[_VEC]) + sum(row[_BODY]) + sum(row[_MEASURED])
+    ):
         return row
     return tuple(
         _finite_or_none(v) if i in _FLOAT_COLUMNS and v is not None else v

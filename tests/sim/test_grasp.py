@@ -87,7 +87,9 @@ def test_user_commands_are_ignored_during_the_grasp(twin: Twin) -> None:
     assert twin.start_grasp()
     assert not twin.start_grasp()  # already running
     out = twin.step(np.array([0.0, 0.3, 0.0]), 0.2)  # would move 6 cm sideways
-    np.testing.assert_array_equal(out, np.zeros(3))
+    # What was sent is the grasp's own command (along +x), not the user's.
+    assert out[1] == pytest.approx(0.0, abs=1e-3)
+    assert 0.0 < out[0] <= twin.grasp_config.approach_speed_m_s + 1e-9
     assert abs(twin.tcp_position()[1] - p0[1]) < 1e-3
     assert twin.tcp_position()[0] > p0[0] + 0.005  # approaching along +x instead
     while twin.grasp_phase.running:

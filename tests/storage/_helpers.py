@@ -45,6 +45,7 @@ def make_sample(tick: int, rng: np.random.Generator | None = None, **overrides: 
         "a_robot": rng.standard_normal(3),
         "a_out": rng.standard_normal(3),
         "v_sent": rng.standard_normal(3),
+        "v_measured": rng.standard_normal(3),
         "theta_d": float(rng.uniform(0, math.pi)),
         "p_tcp": rng.standard_normal(3),
         "quat_tcp": rng.standard_normal(4),

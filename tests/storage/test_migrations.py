@@ -24,8 +24,8 @@ from backend.storage.models import Base
 HEAD = ScriptDirectory.from_config(alembic_config()).get_current_head()
 
 
-def test_there_is_one_head_and_it_is_the_study_revision():
-    assert HEAD == "0002"
+def test_there_is_one_head_and_it_is_the_measured_velocity_revision():
+    assert HEAD == "0003"
 
 
 def test_upgrade_from_empty_to_head_gives_the_models_schema(db_url):
@@ -168,5 +168,47 @@ def test_upgrade_from_0001_keeps_every_trial_sample_and_event(db_url):
             assert "fk_trials_session_id" in fks
             if conn.dialect.name == "sqlite":
                 assert conn.exec_driver_sql("PRAGMA foreign_keys").scalar_one() == 1
+    finally:
+        engine.dispose()
+
+
+def test_upgrade_from_0002_keeps_samples_with_null_measured_velocity_and_downgrades(db_url):
+    """0003 appends v_measured_x/y/z: older samples stay, with NULL there; 0002 drops them."""
+    upgrade(db_url, "0002")
+    engine = make_engine(db_url)
+    try:
+        with engine.begin() as conn:
+            conn.execute(
+                text(
+                    "INSERT INTO trials (id, task, goal, alpha_mode, alpha_initial, "
+                    "control_rate_hz, robot, settings, started_at, status) VALUES "
+                    "(1, 'cylinder', 'near', 'dial', 0.5, 500, 'twin', '{}', "
+                    "'2026-01-01 00:00:00', 'ok')"
+                )
+            )
+            for tick in range(3):
+                conn.execute(
+                    text(
+                        "INSERT INTO samples (trial_id, tick, v_sent_x, grasp_button, "
+                        "grasp_phase, stale_input, speed_limited, workspace_limited, "
+                        "goal_limited, estop) VALUES (1, :tick, 0.05, false, 'idle', false, "
+                        "false, false, false, false)"
+                    ),
+                    {"tick": tick},
+                )
+        upgrade(engine)
+        assert current_revision(engine) == HEAD
+        columns = [c["name"] for c in inspect(engine).get_columns("samples")]
+        assert columns[-3:] == ["v_measured_x", "v_measured_y", "v_measured_z"]
+        with engine.connect() as conn:
+            rows = conn.execute(
+                text("SELECT v_sent_x, v_measured_x, v_measured_y, v_measured_z FROM samples")
+            ).all()
+        assert [tuple(r) for r in rows] == [(0.05, None, None, None)] * 3
+        downgrade(engine, "0002")
+        columns = [c["name"] for c in inspect(engine).get_columns("samples")]
+        assert "v_measured_x" not in columns
+        with engine.connect() as conn:
+            assert conn.execute(text("SELECT count(*) FROM samples")).scalar_one() == 3
     finally:
         engine.dispose()

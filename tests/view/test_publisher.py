@@ -132,6 +132,7 @@ def test_frame_from_twin_with_and_without_a_sample(twin: Twin) -> None:
         a_robot=-v,
         a_out=0.4 * v,
         v_sent=0.4 * v,
+        v_measured=0.4 * v,
         theta_d=0.0,
         p_tcp=np.array([0.6, 0.0, 0.4]),
         quat_tcp=np.array([1.0, 0.0, 0.0, 0.0]),

@@ -1,0 +1,84 @@
+"""The safety envelope on what the arm does: the loop on the real twin, stick held by a test.
+
+Regression checks of the issue's cases on the twin side: the measured TCP speed after a
+full-speed start, the record of a grasp's motion, the box enforced on the measured TCP
+and the grasp's own path. (The adversarial property tests live with ``bench limits``.)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from backend.control.loop import ControlLoop, LoopConfig
+from backend.control.sample import Sample
+from backend.inputs.state import InputState
+from backend.robots.twin import TwinRobot
+from backend.storage.recorder import MemoryRecorder
+from sim.tasks import goal_position
+from tests.sim._helpers import drive_to
+
+PERIOD = 1.0 / 500.0
+V_MAX = 0.1
+
+
+@dataclass
+class Stick:
+    """An input source the test moves: every read is fresh (stamped ``now``)."""
+
+    x: float = 0.0
+    y: float = 0.0
+    twist: float = 0.0
+    grasp: bool = False
+    alpha: float = 0.0
+
+    def read(self, now: float) -> InputState:
+        return InputState(self.x, self.y, self.twist, self.grasp, self.alpha, now)
+
+
+def _loop(robot: TwinRobot, task: str, goal: str, stick: Stick) -> ControlLoop:
+    robot.reset(task, goal)
+    return ControlLoop(
+        robot,
+        stick,
+        MemoryRecorder(),
+        goal_position(task, goal),
+        config=LoopConfig(alpha_fixed=0.0),
+    )
+
+
+def _ticks(loop: ControlLoop, n: int) -> list[Sample]:
+    return [loop.tick(loop._tick * PERIOD) for _ in range(n)]
+
+
+def test_full_stick_from_rest_stays_within_the_speed_bound(twin_robot: TwinRobot) -> None:
+    """The issue's example: cylinder/far, alpha = 0, stick full +x from rest.
+
+    The old servo had the TCP at 0.119 m/s 27 ticks later.
+    """
+    stick = Stick(x=1.0)
+    samples = _ticks(_loop(twin_robot, "cylinder", "far", stick), 300)
+    speeds = np.array([np.linalg.norm(s.v_measured) for s in samples])
+    assert speeds.max() <= 1.05 * V_MAX
+    assert speeds[100:].min() >= 0.095  # and it does go at full speed
+    np.testing.assert_allclose(samples[-1].v_measured, [0.0, -V_MAX, 0.0], atol=0.003)
+
+
+def test_the_record_shows_a_grasps_motion(twin_robot: TwinRobot) -> None:
+    """During the grasp v_sent is the grasp's command (was 0) and v_measured the motion."""
+    stick = Stick()
+    loop = _loop(twin_robot, "cylinder", "near", stick)
+    p_goal = goal_position("cylinder", "near")
+    assert drive_to(twin_robot.twin, p_goal, dt=PERIOD).final_error_m < 0.001
+    stick.grasp = True
+    grasp = [s for s in _ticks(loop, 1500) if s.grasp_phase == "approach"]
+    assert len(grasp) > 100
+    sent = np.array([s.v_sent for s in grasp])
+    measured = np.array([s.v_measured for s in grasp])
+    assert np.max(sent[:, 0]) > 0.04  # the approach moves along +x ...
+    assert np.max(measured[:, 0]) > 0.04  # ... and the arm does
+    # v_measured is the arm's motion: the TCP's finite-difference velocity, one tick later
+    p = np.array([s.p_tcp for s in grasp])
+    fd = np.diff(p, axis=0) / PERIOD
+    np.testing.assert_allclose(measured[1:], fd, atol=0.004)
