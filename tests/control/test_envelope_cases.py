@@ -35,9 +35,9 @@ ALL_GOALS = [(task, goal) for task in TASK_NAMES for goal in goal_names(task)]
 
 Axes = tuple[float, float, float]
 
-#: The twin's side of the issue (servo, wind-up, the box on the measured TCP, the grasp's
-#: path, v_sent in a grasp) is fixed on its own branch; until it is merged these fail, and
-#: strict: a pass says the marker is due to go.
+#: The box on the measured TCP and the grasp's own path are the twin's side of the issue,
+#: fixed on its own branch; until that is merged these fail, and strict: a pass says the
+#: marker is due to go.
 TWIN_PENDING = pytest.mark.xfail(strict=True, reason="issue 14: the twin's envelope fixes")
 
 
@@ -110,7 +110,6 @@ def no_violations(monitor: EnvelopeMonitor) -> str:
 # -- the issue's cases ------------------------------------------------------------------
 
 
-@TWIN_PENDING
 def test_case_1_from_rest_the_tcp_speeds_up_to_v_max_without_overshoot(twin_robot):
     """Cylinder/far, alpha = 0, twist +1 from rest: today 0.119 m/s 27 ticks later."""
     samples, monitor = drive(twin_robot, "cylinder", "far", [(0.6, stick(twist=1.0))])
@@ -120,7 +119,6 @@ def test_case_1_from_rest_the_tcp_speeds_up_to_v_max_without_overshoot(twin_robo
     assert monitor.violations["speed"] == 0, no_violations(monitor)
 
 
-@TWIN_PENDING
 def test_case_1_reversals_and_dial_jumps_do_not_overshoot(twin_robot):
     """Direction flips every 0.2 s, then the dial jumping between the user and the robot."""
     flips = [(0.2, stick(y=1.0 if i % 2 == 0 else -1.0, twist=0.3)) for i in range(4)]
@@ -133,7 +131,6 @@ def test_case_1_reversals_and_dial_jumps_do_not_overshoot(twin_robot):
     assert monitor.violations["speed"] == 0, no_violations(monitor)
 
 
-@TWIN_PENDING
 def test_case_2_and_3_the_floor_corner_neither_winds_up_nor_lets_the_tcp_out(twin_robot):
     """Into the (+x, -y) floor corner, -z against the table, then straight back out.
 
@@ -178,7 +175,6 @@ def test_case_4_a_grasp_at_the_top_face_stays_in_the_box(twin_robot):
     assert monitor.violations["grasp_box"] == 0, no_violations(monitor)
 
 
-@TWIN_PENDING
 def test_case_5_the_record_shows_the_grasps_motion(twin_robot):
     """During a grasp ``v_sent`` is what the arm was told (today 0) and the arm follows it."""
     phases = [(0.05, stick(grasp=True)), (4.0, stick())]
