@@ -6,11 +6,13 @@ on how many worker processes share the chunks). In a chunk, episodes follow
 one another: the twin is reset to a task and goal drawn at random, the loop
 (dial alpha, the study's limits) runs 5 to 30 s of simulated time on a
 ``SimulatedClock`` with the adversarial source, and ``EnvelopeMonitor``
-measures every tick from the arm's reported motion.
+measures every tick from the arm's reported motion. A violation's label names
+its chunk: ``run_chunk(*chunk_jobs(ticks, seed)[i])`` runs chunk ``i`` again.
 """
 
 from __future__ import annotations
 
+import logging
 import multiprocessing
 import time
 from collections.abc import Callable
@@ -42,8 +44,12 @@ def _twin() -> TwinRobot:
     return _robot
 
 
-def run_chunk(ticks: int, seed: int) -> dict[str, Any]:
-    """Run ``ticks`` adversarial ticks with ``seed``; the monitor's figures plus counts."""
+def run_chunk(ticks: int, seed: int, chunk: int = 0) -> dict[str, Any]:
+    """Run ``ticks`` adversarial ticks with ``seed``; the monitor's figures plus counts.
+
+    Violations are labelled ``chunk <chunk> <task>/<goal>`` with the chunk's loop time:
+    ``run_chunk`` with the same arguments reproduces one.
+    """
     robot = _twin()
     config = LoopConfig(rate_hz=robot.control_rate_hz)
     rng = np.random.default_rng(seed)
@@ -63,29 +69,60 @@ def run_chunk(ticks: int, seed: int) -> dict[str, Any]:
         clock=clock,
         on_tick=on_tick,
     )
-    episodes = 0
-    done = 0
     wall0 = time.perf_counter()
+    # The loop warns at each run of refused inputs, hundreds of times here: counted instead.
+    loop_log = logging.getLogger("backend.control.loop")
+    level = loop_log.level
+    loop_log.setLevel(logging.ERROR)
+    try:
+        episodes = _episodes(robot, loop, monitor, rng, ticks, chunk)
+    finally:
+        loop_log.setLevel(level)
+    figures = monitor.figures()
+    figures["episodes"] = episodes
+    figures["segments"] = dict(source.counts)
+    figures["refused_input_episodes"] = loop.refused_episodes
+    figures["wall_s"] = time.perf_counter() - wall0
+    figures["chunk"] = chunk
+    return figures
+
+
+def _episodes(
+    robot: TwinRobot,
+    loop: ControlLoop,
+    monitor: EnvelopeMonitor,
+    rng: np.random.Generator,
+    ticks: int,
+    chunk: int,
+) -> int:
+    """Run episodes on random tasks and goals for ``ticks`` ticks; returns how many."""
+    config = loop.config
+    clock = loop.clock
+    done = episodes = 0
     while done < ticks:
         task = TASK_NAMES[int(rng.integers(len(TASK_NAMES)))]
         goals = goal_names(task)
         goal = goals[int(rng.integers(len(goals)))]
         robot.reset(task, goal)
         loop.p_goal = goal_position(task, goal)
-        monitor.start_episode(f"{task}/{goal}")
+        monitor.start_episode(f"chunk {chunk} {task}/{goal}")
         n = min(ticks - done, round(float(rng.uniform(*EPISODE_S)) * config.rate_hz))
         clock.sleep_until(clock.now() + config.period_s)  # episodes never share a tick time
         done += loop.run(max_ticks=n).ticks
         episodes += 1
-    figures = monitor.figures()
-    figures["episodes"] = episodes
-    figures["segments"] = dict(source.counts)
-    figures["refused_input_episodes"] = loop.refused_episodes
-    figures["wall_s"] = time.perf_counter() - wall0
-    return figures
+    return episodes
 
 
-def _run_chunk_args(args: tuple[int, int]) -> dict[str, Any]:
+def chunk_jobs(ticks: int, seed: int) -> list[tuple[int, int, int]]:
+    """The run's chunks as ``run_chunk`` arguments: (ticks, seed, index), in order."""
+    sizes = [CHUNK_TICKS] * (ticks // CHUNK_TICKS)
+    if ticks % CHUNK_TICKS:
+        sizes.append(ticks % CHUNK_TICKS)
+    seeds = [int(s.generate_state(1)[0]) for s in np.random.SeedSequence(seed).spawn(len(sizes))]
+    return [(n, s, i) for i, (n, s) in enumerate(zip(sizes, seeds, strict=True))]
+
+
+def _run_chunk_args(args: tuple[int, int, int]) -> dict[str, Any]:
     return run_chunk(*args)
 
 
@@ -104,11 +141,7 @@ def bench_limits(
     """
     if ticks < 1 or workers < 1:
         raise ValueError(f"ticks and workers must be >= 1, got {ticks}, {workers}")
-    sizes = [CHUNK_TICKS] * (ticks // CHUNK_TICKS)
-    if ticks % CHUNK_TICKS:
-        sizes.append(ticks % CHUNK_TICKS)
-    seeds = [int(s.generate_state(1)[0]) for s in np.random.SeedSequence(seed).spawn(len(sizes))]
-    jobs = list(zip(sizes, seeds, strict=True))
+    jobs = chunk_jobs(ticks, seed)
     parts: list[dict[str, Any]] = []
     wall0 = time.perf_counter()
 
@@ -136,6 +169,7 @@ def bench_limits(
             for part in pool.imap_unordered(_run_chunk_args, jobs):
                 report(part)
     wall = time.perf_counter() - wall0
+    parts.sort(key=lambda p: p["chunk"])  # in chunk order, however the workers finished
     figures = merge_figures(parts)
     figures["simulated_s"] = figures["ticks"] * LoopConfig().period_s
     figures["wall_s"] = wall
