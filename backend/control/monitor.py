@@ -140,10 +140,8 @@ class EnvelopeMonitor:
             if excursion > tol and not self._grasp_flagged:
                 self._grasp_flagged = True
                 self._violate("grasp_box", s, excursion * 1e3, segment)
-        reported = getattr(s, "v_measured", None)  # the robot's own TCP velocity, if recorded
-        if reported is not None:
-            vm = math.sqrt(float(reported @ reported))
-            self.max_reported_speed_m_s = max(self.max_reported_speed_m_s, vm)
+        vm = s.v_measured  # the TCP velocity the robot reports: a figure, not the judge
+        self.max_reported_speed_m_s = max(self.max_reported_speed_m_s, math.sqrt(float(vm @ vm)))
         if prev is None:
             return
         dt = s.t - prev.t

@@ -39,6 +39,7 @@ def sample(
         a_robot=z3,
         a_out=np.array(a_out),
         v_sent=np.array(a_out),
+        v_measured=np.array(a_out),
         theta_d=math.nan,
         p_tcp=np.array(p),
         quat_tcp=np.array([1.0, 0.0, 0.0, 0.0]),
