@@ -5,6 +5,22 @@ Each function takes a candidate command ``v_ee_base`` (m/s, base frame, shape
 limit changed it; the control loop records every flag in the tick's sample.
 Limits only ever reduce motion: none of them can make the arm go faster or
 leave the workspace.
+
+The workspace box is enforced on where the arm *is*: ``brake_to_workspace``
+limits the velocity toward each face by the measured distance to it,
+``v_toward <= max(0, d) / tau``. The rule is shared by every driver (the loop
+applies it to the twin at 500 Hz; a Gen3 driver applies it with its own
+``tau``). Why ``d / tau`` rather than a constant deceleration ``sqrt(2 a d)``:
+the arm follows a command with a lag (the twin's servo is first order with
+time constant ``tau_arm`` = 8 ms, plus a control period), and with ``d / tau``
+the approach is a linear system, ``tau_arm d'' + d' + d / tau = 0``, which is
+overdamped for ``tau >= 4 tau_arm`` and so never crosses ``d = 0``, whatever the
+speed it arrives at. ``sqrt(2 a d)`` has an infinite gain at the face and would
+overshoot by the lag times the speed there. The cost: the last millimetres are
+covered exponentially (from 0.1 m/s, within 0.5 mm of the face after about
+``tau`` * 5 = 0.25 s at ``tau`` = 0.05 s). A TCP found outside the box (pushed
+there by contact) has ``d < 0``: no velocity toward that face at all, motion
+back in is free.
 """
 
 from __future__ import annotations
@@ -77,6 +93,72 @@ def clamp_to_workspace3(v: Vec3, p: Vec3, workspace: Workspace, dt: float) -> tu
     return (out[0], out[1], out[2]), True
 
 
+#: Braking time constant of the workspace rule for the twin (s): at least 4 x the servo's
+#: 8 ms time constant plus a 2 ms control period, so the approach to a face is overdamped.
+WORKSPACE_BRAKE_S = 0.05
+
+
+def brake_to_workspace3(
+    v: Vec3, p: Vec3, workspace: Workspace, tau_s: float = WORKSPACE_BRAKE_S
+) -> tuple[Vec3, bool]:
+    """``brake_to_workspace`` on plain floats."""
+    x, y, z = v
+    px, py, pz = p
+    (lx, ly, lz), (hx, hy, hz) = workspace.lo, workspace.hi
+    inv = 1.0 / tau_s
+    limited = False
+    if x > 0.0:
+        cap = max(0.0, hx - px) * inv
+        if x > cap:
+            x, limited = cap, True
+    elif x < 0.0:
+        cap = max(0.0, px - lx) * inv
+        if -x > cap:
+            x, limited = -cap, True
+    if y > 0.0:
+        cap = max(0.0, hy - py) * inv
+        if y > cap:
+            y, limited = cap, True
+    elif y < 0.0:
+        cap = max(0.0, py - ly) * inv
+        if -y > cap:
+            y, limited = -cap, True
+    if z > 0.0:
+        cap = max(0.0, hz - pz) * inv
+        if z > cap:
+            z, limited = cap, True
+    elif z < 0.0:
+        cap = max(0.0, pz - lz) * inv
+        if -z > cap:
+            z, limited = -cap, True
+    if not limited:
+        return v, False
+    return (x, y, z), True
+
+
+def brake_to_workspace(
+    v_ee_base: npt.ArrayLike,
+    p_ee_base: npt.ArrayLike,
+    workspace: Workspace,
+    tau_s: float = WORKSPACE_BRAKE_S,
+) -> tuple[FloatArray, bool]:
+    """Limit the velocity toward each face of ``workspace`` by the distance to it.
+
+    ``v_ee_base`` (m/s, base frame) is the candidate command, ``p_ee_base`` (m, base
+    frame) the *measured* TCP position, ``tau_s`` (s, > 0) the braking time constant.
+    Per axis, the component toward a face is at most ``max(0, d) / tau_s`` with ``d``
+    the distance to that face (negative outside the box): the TCP slows down as it
+    nears a face and stops on it, and a TCP outside may only move back in. Motion
+    away from a face is never changed. Returns the command and whether it changed.
+    """
+    if not tau_s > 0.0:
+        raise ValueError(f"tau_s must be positive, got {tau_s!r}")
+    v = np.asarray(v_ee_base, dtype=float).reshape(3).tolist()
+    p = np.asarray(p_ee_base, dtype=float).reshape(3).tolist()
+    out, limited = brake_to_workspace3((v[0], v[1], v[2]), (p[0], p[1], p[2]), workspace, tau_s)
+    return np.array(out), limited
+
+
 def clamp_speed(v_ee_base: npt.ArrayLike, v_max: float) -> tuple[FloatArray, bool]:
     """Scale ``v_ee_base`` (m/s) down so that its norm is at most ``v_max`` (m/s).
 
@@ -93,6 +175,8 @@ def clamp_to_workspace(
 ) -> tuple[FloatArray, bool]:
     """Remove the part of ``v_ee_base`` that would take the TCP out of ``workspace``.
 
+    A one-period prediction on the command alone: it does not account for the arm's
+    lag, so the arm can end up beyond a face (the loop uses ``brake_to_workspace``).
     Per axis: if moving for ``dt`` seconds from ``p_ee_base`` would cross a face
     of the box, that component is reduced so the TCP stops on the face (or set
     to zero when the TCP is already on or past it). Motion back into the box is

@@ -35,7 +35,13 @@ from backend.control.arbitration import (
     goal_rule3,
     robot_command3,
 )
-from backend.control.limits import Workspace, clamp_speed3, clamp_to_workspace3, is_stale
+from backend.control.limits import (
+    WORKSPACE_BRAKE_S,
+    Workspace,
+    brake_to_workspace3,
+    clamp_speed3,
+    is_stale,
+)
 from backend.control.sample import Sample
 from backend.inputs.joystick import DEFAULT_DEADZONE, joystick_to_velocity3
 from backend.inputs.state import InputSource, InputState
@@ -115,6 +121,9 @@ class LoopConfig:
     Speeds in m/s, distances in m, times in s. ``alpha_fixed`` set means alpha
     is fixed (perception test); None means the participant's dial sets it,
     starting at ``alpha_initial`` until the first input arrives.
+    ``workspace_brake_s`` is the braking time constant of the box rule (s; see
+    ``backend.control.limits``): the velocity toward a face is at most the measured
+    distance to it divided by this.
     """
 
     rate_hz: float = 500.0
@@ -132,9 +141,12 @@ class LoopConfig:
             hi=tuple(float(c) for c in WORKSPACE_MAX),  # type: ignore[arg-type]
         )
     )
+    #: Braking time constant of the box rule (s).
+    workspace_brake_s: float = WORKSPACE_BRAKE_S
 
     def __post_init__(self) -> None:
         checks = {
+            "workspace_brake_s": self.workspace_brake_s > 0,
             "rate_hz": self.rate_hz > 0,
             "v_max": self.v_max > 0,
             "slow_radius": self.slow_radius > 0,
@@ -341,8 +353,8 @@ class ControlLoop:
             a_out = arbitrate3(a_user, a_robot, alpha)
             a_out, goal_limited = goal_rule3(a_out, a_user, a_robot, p_tcp, p_goal, cfg.goal_tol)
             a_out, speed_limited = clamp_speed3(a_out, cfg.v_max)
-            a_out, workspace_limited = clamp_to_workspace3(
-                a_out, p_tcp, cfg.workspace, cfg.period_s
+            a_out, workspace_limited = brake_to_workspace3(
+                a_out, p_tcp, cfg.workspace, cfg.workspace_brake_s
             )
         grasp_down = inp is not None and not stale and not halted and inp.grasp
         press = grasp_down and not self._grasp_was_down

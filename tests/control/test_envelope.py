@@ -10,13 +10,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import pytest
 
 from backend.control.loop import ControlLoop, LoopConfig
 from backend.control.sample import Sample
 from backend.inputs.state import InputState
 from backend.robots.twin import TwinRobot
 from backend.storage.recorder import MemoryRecorder
-from sim.tasks import goal_position
+from sim.tasks import WORKSPACE_MAX, WORKSPACE_MIN, goal_position
 from tests.sim._helpers import drive_to
 
 PERIOD = 1.0 / 500.0
@@ -82,3 +83,44 @@ def test_the_record_shows_a_grasps_motion(twin_robot: TwinRobot) -> None:
     p = np.array([s.p_tcp for s in grasp])
     fd = np.diff(p, axis=0) / PERIOD
     np.testing.assert_allclose(measured[1:], fd, atol=0.004)
+
+
+def _excursion_mm(samples: list[Sample]) -> float:
+    """Largest distance of the measured TCP beyond a face of the box (mm; 0 inside)."""
+    p = np.array([s.p_tcp for s in samples])
+    lo, hi = np.array(WORKSPACE_MIN), np.array(WORKSPACE_MAX)
+    return float(max(0.0, np.max(lo - p), np.max(p - hi)) * 1e3)
+
+
+def _hold(loop: ControlLoop, stick: Stick, n: int, **axes: float) -> list[Sample]:
+    for name, value in axes.items():
+        setattr(stick, name, value)
+    return _ticks(loop, n)
+
+
+def test_pushing_along_the_x_face_stays_on_it(twin_robot: TwinRobot) -> None:
+    """Full +x into the face, then +x and +y together (old: 3 mm outside while held)."""
+    stick = Stick()
+    loop = _loop(twin_robot, "cylinder", "far", stick)
+    samples = _hold(loop, stick, 1500, y=1.0)  # stick forward: +x
+    assert samples[-1].p_tcp[0] == pytest.approx(WORKSPACE_MAX[0], abs=1e-3)  # at the face
+    assert samples[-1].workspace_limited
+    samples += _hold(loop, stick, 1500, x=-1.0, y=1.0)  # forward and left: +x +y
+    samples += _hold(loop, stick, 1000, x=1.0, y=1.0)  # forward and right: +x -y
+    y = np.array([s.p_tcp[1] for s in samples])
+    assert y.max() > 0.15 and y[-1] < y.max() - 0.1  # it did slide along the face, both ways
+    assert _excursion_mm(samples) <= 1.0
+    assert max(np.linalg.norm(s.v_measured) for s in samples) <= 1.05 * V_MAX
+
+
+def test_pressing_down_in_the_floor_corner_does_not_slide_out(twin_robot: TwinRobot) -> None:
+    """At the (+x, -y) corner near the floor a pure -z is held for 6 s (old: 61 mm out)."""
+    stick = Stick()
+    loop = _loop(twin_robot, "cylinder", "far", stick)
+    samples = _hold(loop, stick, 1500, y=1.0)  # to the +x face
+    samples += _hold(loop, stick, 1500, x=1.0, y=1.0)  # into the (+x, -y) edge
+    samples += _hold(loop, stick, 3000, x=0.0, y=0.0, twist=-1.0)  # down to the floor
+    assert samples[-1].p_tcp[2] == pytest.approx(WORKSPACE_MIN[2], abs=1e-3)
+    samples += _hold(loop, stick, 3000)  # and keep pressing
+    assert _excursion_mm(samples) <= 1.0
+    assert max(np.linalg.norm(s.v_measured) for s in samples) <= 1.05 * V_MAX
