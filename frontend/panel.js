@@ -96,7 +96,9 @@
     else if (s.goal_limited) flags.push("slowing near goal");
     $("l-safety").textContent = flags.length ? flags.join(", ") : "ok";
     $("l-grasp").textContent = (s.grasp_phase || "–") +
-      (s.goal_distance_m === undefined ? "" : ` · ${fmt(s.goal_distance_m * 100, 1)} cm to goal`);
+      (s.goal_distance_m === undefined ? "" : ` · ${fmt(s.goal_distance_m * 100, 1)} cm to goal`) +
+      (s.grasp_refused ? ` · grasp refused: ${s.grasp_refused}` : "");
+    $("l-grasp").classList.toggle("refused", Boolean(s.grasp_refused));
     $("l-driver").textContent = s.driver || "nobody";
     const trialId = s.trial ? s.trial.id : null;
     if (trialId !== lastTrialId) { lastTrialId = trialId; refreshTrials(); }

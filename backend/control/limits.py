@@ -159,6 +159,28 @@ def brake_to_workspace(
     return np.array(out), limited
 
 
+#: Why a grasp was refused, as the panel shows it.
+GRASP_EDGE_MESSAGE = "too close to the workspace edge"
+
+
+def grasp_path_inside3(
+    p: Vec3, approach_axis: Vec3, workspace: Workspace, approach_m: float, lift_m: float
+) -> bool:
+    """Whether the grasp action's path from ``p`` stays in ``workspace``.
+
+    The grasp moves the TCP ``approach_m`` along ``approach_axis`` (a unit vector,
+    base frame), closes, then lifts ``lift_m`` along +z: two straight segments. The box
+    is convex, so the path stays inside when both ends do (``p`` itself is where the
+    TCP is; the braking rule keeps it inside). Distances in m, base frame.
+    """
+    px, py, pz = p
+    ax, ay, az = approach_axis
+    end = (px + approach_m * ax, py + approach_m * ay, pz + approach_m * az)
+    top = (end[0], end[1], end[2] + lift_m)
+    lo, hi = workspace.lo, workspace.hi
+    return all(lo[i] <= end[i] <= hi[i] and lo[i] <= top[i] <= hi[i] for i in range(3))
+
+
 def clamp_speed(v_ee_base: npt.ArrayLike, v_max: float) -> tuple[FloatArray, bool]:
     """Scale ``v_ee_base`` (m/s) down so that its norm is at most ``v_max`` (m/s).
 

@@ -36,10 +36,12 @@ from backend.control.arbitration import (
     robot_command3,
 )
 from backend.control.limits import (
+    GRASP_EDGE_MESSAGE,
     WORKSPACE_BRAKE_S,
     Workspace,
     brake_to_workspace3,
     clamp_speed3,
+    grasp_path_inside3,
     is_stale,
 )
 from backend.control.sample import Sample
@@ -48,7 +50,7 @@ from backend.inputs.state import InputSource, InputState
 from backend.robots.base import Robot
 from backend.stats import percentiles
 from backend.storage.recorder import Recorder
-from sim.tasks import WORKSPACE_MAX, WORKSPACE_MIN
+from sim.tasks import APPROACH_DISTANCE_M, LIFT_HEIGHT_M, WORKSPACE_MAX, WORKSPACE_MIN
 
 log = logging.getLogger(__name__)
 
@@ -143,6 +145,9 @@ class LoopConfig:
     )
     #: Braking time constant of the box rule (s).
     workspace_brake_s: float = WORKSPACE_BRAKE_S
+    #: The grasp action's path, checked against the box before a grasp starts (m).
+    grasp_approach_m: float = APPROACH_DISTANCE_M
+    grasp_lift_m: float = LIFT_HEIGHT_M
 
     def __post_init__(self) -> None:
         checks = {
@@ -279,6 +284,10 @@ class ControlLoop:
         self._stop = threading.Event()
         #: While True (the emergency stop), every tick commands zero and no grasp starts.
         self.halted = False
+        #: Grasp presses refused because the grasp's path would leave the box (a count),
+        #: and the last one: (loop time s, the reason the panel shows).
+        self.grasp_refusals = 0
+        self.last_grasp_refusal: tuple[float, str] | None = None
 
     @property
     def p_goal(self) -> FloatArray:
@@ -362,8 +371,15 @@ class ControlLoop:
         a_out_arr = np.array(a_out)
         t2 = time.perf_counter_ns()
 
-        if press and not grasping and self.robot.start_grasp():
-            log.info("grasp started at t=%.3f s, TCP at %s", t, p_tcp)
+        if press and not grasping and not invalid_state:
+            if not self._grasp_path_inside(p_tcp, state.quat_tcp):
+                self.grasp_refusals += 1
+                self.last_grasp_refusal = (t, GRASP_EDGE_MESSAGE)
+                log.warning(
+                    "grasp refused at t=%.3f s, TCP at %s: %s", t, p_tcp, GRASP_EDGE_MESSAGE
+                )
+            elif self.robot.start_grasp():
+                log.info("grasp started at t=%.3f s, TCP at %s", t, p_tcp)
         if halted:
             self.robot.stop()
             v_sent = _ZERO3
@@ -408,6 +424,18 @@ class ControlLoop:
         if self.on_tick is not None:
             self.on_tick(sample)
         return sample
+
+    def _grasp_path_inside(self, p_tcp: Vec3, quat_tcp: FloatArray) -> bool:
+        """Whether a grasp started now would keep the TCP in the box (approach and lift).
+
+        The approach axis is the TCP's x axis, from its measured orientation.
+        """
+        w, x, y, z = quat_tcp.tolist()
+        axis = (1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y + w * z), 2.0 * (x * z - w * y))
+        cfg = self.config
+        return grasp_path_inside3(
+            p_tcp, axis, cfg.workspace, cfg.grasp_approach_m, cfg.grasp_lift_m
+        )
 
     def run(
         self,

@@ -193,6 +193,7 @@ class ControlService:
         self._trial: _RunningTrial | None = None
         self._task, self._goal = "cylinder", "far"
         self._prev: Sample | None = None
+        self._grasp_refusals_seen = 0
         self._tick_times: list[float] = []
         self.loop_hz = math.nan
         self._thread: threading.Thread | None = None
@@ -417,6 +418,13 @@ class ControlService:
     def _trial_id(self) -> int | None:
         return None if self._trial is None else self._trial.trial_id
 
+    def _recent_grasp_refusal(self, t: float) -> str | None:
+        """Why the last grasp press was refused, if that was less than a few seconds ago."""
+        refusal = self.loop.last_grasp_refusal
+        if refusal is None or not 0.0 <= t - refusal[0] < GRASP_REFUSAL_SHOWN_S:
+            return None
+        return refusal[1]
+
     def _setup_scene(self, task: str, goal: str) -> None:
         self.robot.reset(task, goal)
         self._task, self._goal = task, goal
@@ -481,6 +489,18 @@ class ControlService:
             span = times[-1] - times[0]
             self.loop_hz = (len(times) - 1) / span if span > 0 else math.nan
             times.clear()
+        if self.loop.grasp_refusals != self._grasp_refusals_seen:
+            self._grasp_refusals_seen = self.loop.grasp_refusals
+            refusal = self.loop.last_grasp_refusal
+            self.store.add_event(
+                "grasp_refused",
+                trial_id=self._trial_id(),
+                t=s.t,
+                detail={
+                    "reason": None if refusal is None else refusal[1],
+                    "p_tcp": np.round(s.p_tcp, 4).tolist(),
+                },
+            )
         trial = self._trial
         if trial is None:
             self._prev = s
@@ -637,12 +657,17 @@ class ControlService:
                 gripper_opening_m=s.gripper_opening,
                 goal_distance_m=goal_distance,
                 at_goal=goal_distance <= self.loop.config.goal_tol,
+                grasp_refused=self._recent_grasp_refusal(s.t),
             )
         if self.blind:  # every figure alpha could be read from, not alpha alone
             out.update(dict.fromkeys(BLINDED_LIVE_FIELDS))
             if out["trial"] is not None:
                 out["trial"]["theta_d_mean_rad"] = None
         return out
+
+
+#: How long the panel shows that a grasp was refused (s of loop time).
+GRASP_REFUSAL_SHOWN_S = 3.0
 
 
 def _finite(x: float) -> float | None:

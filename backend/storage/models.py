@@ -56,6 +56,7 @@ EVENT_KINDS: Final = (
     "alpha_change",
     "button",
     "grasp_start",
+    "grasp_refused",
     "grasp_result",
     "estop",
     "stale_input",

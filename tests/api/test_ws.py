@@ -55,6 +55,27 @@ def test_driving_moves_the_arm_and_the_dial_sets_alpha(client: TestClient):
     client.post("/api/trials/current/stop")
 
 
+def test_a_grasp_at_the_top_face_is_refused_and_the_panel_is_told(client: TestClient):
+    """The lift would leave the box: no grasp, an event, and the reason in the live state."""
+    trial_id = start_trial(client, alpha_mode="fixed", alpha=0.0)
+    with client.websocket_connect("ws://127.0.0.1/ws/input") as ws:
+        receive(ws, "lease")
+        for _ in range(150):  # about 1.5 s of "up" at 100 Hz: 0.1 m up to the top face
+            ws.send_text(json.dumps({**NEUTRAL, "twist": 1.0}))
+            time.sleep(0.01)
+        assert client.get("/api/state").json()["p_tcp"][2] > 0.499
+        for _ in range(20):
+            ws.send_text(json.dumps({**NEUTRAL, "grasp": True}))
+            time.sleep(0.01)
+        live = client.get("/api/state").json()
+        assert live["grasp_refused"] == "too close to the workspace edge"
+        assert live["grasp_phase"] == "idle"
+    refused = events(client, "grasp_refused")
+    assert refused and refused[-1]["trial_id"] == trial_id
+    assert refused[-1]["detail"]["reason"] == "too close to the workspace edge"
+    client.post("/api/trials/current/stop")
+
+
 def test_stale_input_stops_the_arm(client: TestClient):
     start_trial(client, alpha_mode="fixed", alpha=0.0)
     with client.websocket_connect("ws://127.0.0.1/ws/input") as ws:

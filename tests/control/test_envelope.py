@@ -124,3 +124,48 @@ def test_pressing_down_in_the_floor_corner_does_not_slide_out(twin_robot: TwinRo
     samples += _hold(loop, stick, 3000)  # and keep pressing
     assert _excursion_mm(samples) <= 1.0
     assert max(np.linalg.norm(s.v_measured) for s in samples) <= 1.05 * V_MAX
+
+
+def _grasp(loop: ControlLoop, stick: Stick, n: int) -> list[Sample]:
+    """Press the grasp button (stick released) and tick ``n`` times."""
+    stick.x = stick.y = stick.twist = 0.0
+    stick.grasp = True
+    return _ticks(loop, n)
+
+
+def test_grasp_at_the_x_face_is_refused_and_stays_inside(twin_robot: TwinRobot) -> None:
+    """The approach would leave through +x (old: the TCP went to x = 0.93, face at 0.88)."""
+    stick = Stick()
+    loop = _loop(twin_robot, "cylinder", "far", stick)
+    samples = _hold(loop, stick, 1500, y=1.0)
+    samples += _grasp(loop, stick, 1500)
+    assert all(s.grasp_phase == "idle" for s in samples)
+    assert loop.grasp_refusals == 1
+    assert loop.last_grasp_refusal is not None
+    assert loop.last_grasp_refusal[1] == "too close to the workspace edge"
+    assert _excursion_mm(samples) <= 1.0
+
+
+def test_grasp_at_the_top_face_is_refused_and_stays_inside(twin_robot: TwinRobot) -> None:
+    """The lift would leave through the top (old: z = 0.55, face at 0.50)."""
+    stick = Stick()
+    loop = _loop(twin_robot, "cylinder", "far", stick)
+    samples = _hold(loop, stick, 1500, twist=1.0)
+    assert samples[-1].p_tcp[2] == pytest.approx(WORKSPACE_MAX[2], abs=1e-3)
+    samples += _grasp(loop, stick, 1500)
+    assert all(s.grasp_phase == "idle" for s in samples)
+    assert loop.grasp_refusals == 1
+    assert _excursion_mm(samples) <= 1.0
+
+
+def test_grasp_with_room_for_its_path_starts(twin_robot: TwinRobot) -> None:
+    """6 cm from the +x face and 6 cm below the top: the grasp runs (and stays inside)."""
+    stick = Stick()
+    loop = _loop(twin_robot, "cylinder", "far", stick)
+    twin = twin_robot.twin
+    start = np.array([WORKSPACE_MAX[0] - 0.06, 0.0, WORKSPACE_MAX[2] - 0.06])
+    assert drive_to(twin, start, dt=PERIOD).final_error_m < 0.001
+    samples = _grasp(loop, stick, 2500)
+    assert samples[1].grasp_phase == "approach"
+    assert loop.grasp_refusals == 0
+    assert _excursion_mm(samples) <= 1.0
