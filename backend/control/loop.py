@@ -35,14 +35,22 @@ from backend.control.arbitration import (
     goal_rule3,
     robot_command3,
 )
-from backend.control.limits import Workspace, clamp_speed3, clamp_to_workspace3, is_stale
+from backend.control.limits import (
+    GRASP_EDGE_MESSAGE,
+    WORKSPACE_BRAKE_S,
+    Workspace,
+    brake_to_workspace3,
+    clamp_speed3,
+    grasp_path_inside3,
+    is_stale,
+)
 from backend.control.sample import Sample
 from backend.inputs.joystick import DEFAULT_DEADZONE, joystick_to_velocity3
 from backend.inputs.state import InputSource, InputState, input_problem
 from backend.robots.base import Robot
 from backend.stats import percentiles
 from backend.storage.recorder import Recorder
-from sim.tasks import WORKSPACE_MAX, WORKSPACE_MIN
+from sim.tasks import APPROACH_DISTANCE_M, LIFT_HEIGHT_M, WORKSPACE_MAX, WORKSPACE_MIN
 
 log = logging.getLogger(__name__)
 
@@ -115,6 +123,9 @@ class LoopConfig:
     Speeds in m/s, distances in m, times in s. ``alpha_fixed`` set means alpha
     is fixed (perception test); None means the participant's dial sets it,
     starting at ``alpha_initial`` until the first input arrives.
+    ``workspace_brake_s`` is the braking time constant of the box rule (s; see
+    ``backend.control.limits``): the velocity toward a face is at most the measured
+    distance to it divided by this.
     """
 
     rate_hz: float = 500.0
@@ -132,9 +143,15 @@ class LoopConfig:
             hi=tuple(float(c) for c in WORKSPACE_MAX),  # type: ignore[arg-type]
         )
     )
+    #: Braking time constant of the box rule (s).
+    workspace_brake_s: float = WORKSPACE_BRAKE_S
+    #: The grasp action's path, checked against the box before a grasp starts (m).
+    grasp_approach_m: float = APPROACH_DISTANCE_M
+    grasp_lift_m: float = LIFT_HEIGHT_M
 
     def __post_init__(self) -> None:
         checks = {
+            "workspace_brake_s": self.workspace_brake_s > 0,
             "rate_hz": self.rate_hz > 0,
             "v_max": self.v_max > 0,
             "slow_radius": self.slow_radius > 0,
@@ -281,6 +298,10 @@ class ControlLoop:
         self._stop = threading.Event()
         #: While True (the emergency stop), every tick commands zero and no grasp starts.
         self.halted = False
+        #: Grasp presses refused because the grasp's path would leave the box (a count),
+        #: and the last one: (loop time s, the reason the panel shows).
+        self.grasp_refusals = 0
+        self.last_grasp_refusal: tuple[float, str] | None = None
 
     @property
     def p_goal(self) -> FloatArray:
@@ -372,8 +393,8 @@ class ControlLoop:
             a_out = arbitrate3(a_user, a_robot, alpha)
             a_out, goal_limited = goal_rule3(a_out, a_user, a_robot, p_tcp, p_goal, cfg.goal_tol)
             a_out, speed_limited = clamp_speed3(a_out, cfg.v_max)
-            a_out, workspace_limited = clamp_to_workspace3(
-                a_out, p_tcp, cfg.workspace, cfg.period_s
+            a_out, workspace_limited = brake_to_workspace3(
+                a_out, p_tcp, cfg.workspace, cfg.workspace_brake_s
             )
         grasp_down = inp is not None and not stale and not halted and inp.grasp
         press = grasp_down and not self._grasp_was_down
@@ -381,8 +402,15 @@ class ControlLoop:
         a_out_arr = np.array(a_out)
         t2 = time.perf_counter_ns()
 
-        if press and not grasping and self.robot.start_grasp():
-            log.info("grasp started at t=%.3f s, TCP at %s", t, p_tcp)
+        if press and not grasping and not invalid_state:
+            if not self._grasp_path_inside(p_tcp, state.quat_tcp):
+                self.grasp_refusals += 1
+                self.last_grasp_refusal = (t, GRASP_EDGE_MESSAGE)
+                log.warning(
+                    "grasp refused at t=%.3f s, TCP at %s: %s", t, p_tcp, GRASP_EDGE_MESSAGE
+                )
+            elif self.robot.start_grasp():
+                log.info("grasp started at t=%.3f s, TCP at %s", t, p_tcp)
         if halted:
             self.robot.stop()
             v_sent = _ZERO3
@@ -429,6 +457,18 @@ class ControlLoop:
         if self.on_tick is not None:
             self.on_tick(sample)
         return sample
+
+    def _grasp_path_inside(self, p_tcp: Vec3, quat_tcp: FloatArray) -> bool:
+        """Whether a grasp started now would keep the TCP in the box (approach and lift).
+
+        The approach axis is the TCP's x axis, from its measured orientation.
+        """
+        w, x, y, z = quat_tcp.tolist()
+        axis = (1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y + w * z), 2.0 * (x * z - w * y))
+        cfg = self.config
+        return grasp_path_inside3(
+            p_tcp, axis, cfg.workspace, cfg.grasp_approach_m, cfg.grasp_lift_m
+        )
 
     def run(
         self,
