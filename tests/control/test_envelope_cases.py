@@ -15,7 +15,6 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
-import pytest
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
@@ -34,11 +33,6 @@ V_BOUND = 1.05 * V_MAX
 ALL_GOALS = [(task, goal) for task in TASK_NAMES for goal in goal_names(task)]
 
 Axes = tuple[float, float, float]
-
-#: The box on the measured TCP and the grasp's own path are the twin's side of the issue,
-#: fixed on its own branch; until that is merged these fail, and strict: a pass says the
-#: marker is due to go.
-TWIN_PENDING = pytest.mark.xfail(strict=True, reason="issue 14: the twin's envelope fixes")
 
 
 class _Scripted:
@@ -148,7 +142,6 @@ def test_case_2_and_3_the_floor_corner_neither_winds_up_nor_lets_the_tcp_out(twi
     assert monitor.violations["speed"] == 0, no_violations(monitor)
 
 
-@TWIN_PENDING
 def test_case_3_pushing_along_the_x_face_keeps_the_tcp_inside(twin_robot):
     """Up to the +x face, then +y along it: today 3 mm outside while the stick is held."""
     phases = [(3.0, stick(y=1.0)), (2.0, stick(x=-1.0)), (1.0, stick(x=1.0, y=1.0))]
@@ -157,7 +150,6 @@ def test_case_3_pushing_along_the_x_face_keeps_the_tcp_inside(twin_robot):
     assert monitor.violations["box"] == 0, no_violations(monitor)
 
 
-@TWIN_PENDING
 def test_case_4_a_grasp_at_the_x_face_stays_in_the_box(twin_robot):
     """Grasp pressed at the +x face: today the approach takes the TCP to x = 0.93 (face 0.88)."""
     phases = [(3.0, stick(y=1.0)), (0.1, stick(grasp=True)), (4.5, stick())]
@@ -166,7 +158,6 @@ def test_case_4_a_grasp_at_the_x_face_stays_in_the_box(twin_robot):
     assert monitor.violations["grasp_box"] == 0, no_violations(monitor)
 
 
-@TWIN_PENDING
 def test_case_4_a_grasp_at_the_top_face_stays_in_the_box(twin_robot):
     """Grasp pressed at the top face: today the lift takes the TCP to z = 0.55 (face 0.50)."""
     phases = [(1.5, stick(twist=1.0)), (0.1, stick(grasp=True)), (4.5, stick())]
@@ -247,7 +238,6 @@ def sequence_source(
     return make, edges[-1]
 
 
-@TWIN_PENDING
 @settings(
     max_examples=12,
     deadline=None,
