@@ -53,6 +53,7 @@ class EventKind(StrEnum):
     BUTTON = "button"
     GRASP_PHASE = "grasp_phase"  # the grasp action entered approach, close or lift
     GRASP_RESULT = "grasp_result"  # the grasp action ended: succeeded or failed
+    GRASP_REFUSED = "grasp_refused"  # a grasp press whose path would leave the workspace box
     ESTOP = "estop"
     STALE_INPUT = "stale_input"
     LEASE_CHANGE = "lease_change"

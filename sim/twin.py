@@ -97,6 +97,7 @@ class _Scene:
     arm_qvel: FloatArray
     left_pad_xpos: FloatArray
     right_pad_xpos: FloatArray
+    tcp_vel6: FloatArray  # work buffer of mj_objectVelocity: (angular, linear)
 
 
 def _make_scene(model: mujoco.MjModel, controller_config: ControllerConfig) -> _Scene:
@@ -138,6 +139,7 @@ def _make_scene(model: mujoco.MjModel, controller_config: ControllerConfig) -> _
         arm_qvel=data.qvel[:7],
         left_pad_xpos=data.geom_xpos[left_pad1],
         right_pad_xpos=data.geom_xpos[right_pad1],
+        tcp_vel6=np.zeros(6),
     )
 
 
@@ -253,12 +255,12 @@ class Twin:
 
     def read_all(
         self,
-    ) -> tuple[float, FloatArray, FloatArray, FloatArray, FloatArray, float]:
+    ) -> tuple[float, FloatArray, FloatArray, FloatArray, FloatArray, float, FloatArray]:
         """Everything a control tick reads, in one call (copies).
 
         ``(time s, tcp_position (3,), tcp_quaternion (4,), q (7,), dq (7,),
-        gripper_opening m)``: the same values as the single accessors, at a third
-        of their combined cost.
+        gripper_opening m, tcp_velocity (3,) m/s)``: the same values as the single
+        accessors, at a third of their combined cost.
         """
         s = self._s
         quat = np.empty(4)
@@ -270,7 +272,19 @@ class Twin:
             s.arm_qpos.copy(),
             s.arm_qvel.copy(),
             self.gripper_opening(),
+            self.tcp_velocity(),
         )
+
+    def tcp_velocity(self) -> FloatArray:
+        """Measured TCP linear velocity (m/s, base frame, (3,)); a new array.
+
+        The velocity of the ``tcp`` site from the simulated joint speeds (what a
+        Gen3 reports as its measured tool twist), at the current state.
+        """
+        s = self._s
+        v6 = s.tcp_vel6
+        mujoco.mj_objectVelocity(s.model, s.data, mujoco.mjtObj.mjOBJ_SITE, s.site_id, v6, 0)
+        return v6[3:].copy()
 
     def tcp_rotation(self) -> FloatArray:
         """TCP orientation as a rotation matrix (base frame, (3, 3), columns = TCP axes); a copy."""
@@ -285,7 +299,7 @@ class Twin:
         return self._s.arm_qvel.copy()
 
     def joint_targets(self) -> FloatArray:
-        """Integrated arm joint targets q_ref the position actuators track (rad, (7,)); a copy."""
+        """Held arm joint targets q_ref (rad, (7,); see ``sim.cartesian``); a copy."""
         return self._s.controller.q_ref.copy()
 
     def gripper_opening(self) -> float:
@@ -358,17 +372,19 @@ class Twin:
         Returns the TCP velocity actually commanded after the joint-speed caps and
         joint-limit avoidance: ``v_ee_base`` scaled by the uniform factor they imposed
         (m/s, base frame, (3,), of the last timestep; exactly zero for a zero command).
-        While a grasp action runs the command is ignored, the grasp advances instead,
-        and the result is zeros.
+        While a grasp action runs the command is ignored and the grasp advances
+        instead; the result is then what the grasp commanded at the last timestep
+        (m/s, base frame), so the record shows the grasp's motion too.
         """
         n = self._substeps.get(dt) or self._count_substeps(dt)
         if self._grasp_phase.running:
+            sent = self._zero3
             for _ in range(n):
                 self._grasp_update()
                 v = self._grasp_v if self._grasp_phase.running else self._zero3
-                self.ik_step(v)
+                sent = self.ik_step(v)
                 self.physics_step()
-            return np.zeros(3)
+            return sent.copy()
         v = self._v
         v[:] = v_ee_base
         if not math.isfinite(v[0] + v[1] + v[2]):

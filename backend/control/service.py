@@ -245,6 +245,7 @@ class ControlService:
         self._armed: _ArmedTrial | None = None
         self._task, self._goal = "cylinder", "far"
         self._prev: Sample | None = None
+        self._grasp_refusals_seen = 0
         self._tick_times: list[float] = []
         self.loop_hz = math.nan
         self._thread: threading.Thread | None = None
@@ -267,6 +268,7 @@ class ControlService:
             config=config or LoopConfig(rate_hz=robot.control_rate_hz),
             clock=self.clock,
             on_tick=self._on_tick,
+            on_input_refused=self._input_refused,
         )
         #: The process's garbage collections while the loop runs (they hold the GIL).
         self.gc_watch = GcWatch(warn_after_s=self.loop.config.period_s)
@@ -588,6 +590,13 @@ class ControlService:
         self.loop.before_start = False
         self._recorder.target = NullRecorder()
 
+    def _recent_grasp_refusal(self, t: float) -> str | None:
+        """Why the last grasp press was refused, if that was less than a few seconds ago."""
+        refusal = self.loop.last_grasp_refusal
+        if refusal is None or not 0.0 <= t - refusal[0] < GRASP_REFUSAL_SHOWN_S:
+            return None
+        return refusal[1]
+
     def _setup_scene(self, task: str, goal: str) -> None:
         self.robot.reset(task, goal)
         self._task, self._goal = task, goal
@@ -660,6 +669,18 @@ class ControlService:
             span = times[-1] - times[0]
             self.loop_hz = (len(times) - 1) / span if span > 0 else math.nan
             times.clear()
+        if self.loop.grasp_refusals != self._grasp_refusals_seen:
+            self._grasp_refusals_seen = self.loop.grasp_refusals
+            refusal = self.loop.last_grasp_refusal
+            self.store.add_event(
+                "grasp_refused",
+                trial_id=self._trial_id(),
+                t=s.t,
+                detail={
+                    "reason": None if refusal is None else refusal[1],
+                    "p_tcp": np.round(s.p_tcp, 4).tolist(),
+                },
+            )
         trial = self._trial
         if trial is None:
             armed = self._armed
@@ -708,6 +729,16 @@ class ControlService:
                 add(kind, trial_id=tid, t=s.t, detail={"phase": s.grasp_phase})
         if s.grasp_phase in _FINISHED_PHASES:
             self._end_trial_now(TrialStatusValue.OK, s.grasp_phase == GraspPhase.SUCCEEDED)
+
+    def _input_refused(self, t: float, reason: str) -> None:
+        # The loop calls this once per run of refused reads (its source returned something
+        # that is not a valid InputState); add_event only enqueues, as the tick requires.
+        self.store.add_event(
+            "input_rejected",
+            trial_id=self._trial_id(),
+            t=t,
+            detail={"client": "control loop", "count": 1, "error": reason},
+        )
 
     def _lease_changed(self, old: str | None, new: str | None, reason: str) -> None:
         self.store.add_event(
@@ -836,6 +867,7 @@ class ControlService:
                 gripper_opening_m=s.gripper_opening,
                 goal_distance_m=goal_distance,
                 at_goal=goal_distance <= self.loop.config.goal_tol,
+                grasp_refused=self._recent_grasp_refusal(s.t),
             )
         if self.blind:  # every figure alpha could be read from, not alpha alone
             out.update(dict.fromkeys(BLINDED_LIVE_FIELDS))
@@ -867,6 +899,10 @@ class ControlService:
             "reading": dial.reading,
             "tolerance": DIAL_START_TOLERANCE,
         }
+
+
+#: How long the panel shows that a grasp was refused (s of loop time).
+GRASP_REFUSAL_SHOWN_S = 3.0
 
 
 def _finite(x: float) -> float | None:

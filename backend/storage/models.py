@@ -286,7 +286,9 @@ class Trial(Base):
         ),
     )
     samples_count: Mapped[int | None] = mapped_column(
-        Integer, nullable=True, info=_doc(
+        Integer,
+        nullable=True,
+        info=_doc(
             doc=(
                 "samples of the trial proper; this and every metric above leave out the"
                 " ticks before the start (samples.before_start)"
@@ -414,7 +416,8 @@ class SampleRow(Base):
     """One control tick of one trial (``backend.control.sample.Sample``, flattened).
 
     Vectors become one column per component (``a_user_x`` ...); ``q1..q7`` and
-    ``dq1..dq7`` are the joint angles (rad) and velocities (rad/s). Float
+    ``dq1..dq7`` are the joint angles (rad) and velocities (rad/s);
+    ``v_measured_x/y/z`` (m/s), added later, come last. Float
     columns are nullable so a non-finite value can be kept as NULL; see the
     module docstring.
     """
@@ -625,6 +628,34 @@ class SampleRow(Base):
                 " proper from 0; trial metrics leave them out"
             )
         ),
+    )
+    # Appended by migration 0005, so after the rest (NULL in older samples).
+    v_measured_x: Mapped[float | None] = _fn(
+        info=_doc(
+            doc=(
+                "TCP velocity the robot measured at the start of the tick, base frame, x"
+                " component; empty in samples recorded before migration 0005"
+            ),
+            unit="m/s",
+        )
+    )
+    v_measured_y: Mapped[float | None] = _fn(
+        info=_doc(
+            doc=(
+                "TCP velocity the robot measured at the start of the tick, base frame, y"
+                " component; empty in samples recorded before migration 0005"
+            ),
+            unit="m/s",
+        )
+    )
+    v_measured_z: Mapped[float | None] = _fn(
+        info=_doc(
+            doc=(
+                "TCP velocity the robot measured at the start of the tick, base frame, z"
+                " component; empty in samples recorded before migration 0005"
+            ),
+            unit="m/s",
+        )
     )
 
 

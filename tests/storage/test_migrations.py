@@ -24,8 +24,8 @@ from backend.storage.models import Base
 HEAD = ScriptDirectory.from_config(alembic_config()).get_current_head()
 
 
-def test_there_is_one_head_and_it_is_the_study_revision():
-    assert HEAD == "0004"
+def test_there_is_one_head_and_it_is_the_measured_velocity_revision():
+    assert HEAD == "0005"
 
 
 def test_upgrade_from_empty_to_head_gives_the_models_schema(db_url):
@@ -268,5 +268,47 @@ def test_upgrade_from_0002_fills_the_new_measures_from_the_samples(db_url):
         two = got[2]
         assert two[:3] == (0, 0.3, 0.0) and bool(two[7]) is False
         assert got[3] == (None,) * 10
+    finally:
+        engine.dispose()
+
+
+def test_upgrade_from_0004_keeps_samples_with_null_measured_velocity_and_downgrades(db_url):
+    """0005 appends v_measured_x/y/z: older samples stay, with NULL there; 0004 drops them."""
+    upgrade(db_url, "0004")
+    engine = make_engine(db_url)
+    try:
+        with engine.begin() as conn:
+            conn.execute(
+                text(
+                    "INSERT INTO trials (id, task, goal, alpha_mode, alpha_initial, "
+                    "control_rate_hz, robot, settings, started_at, status) VALUES "
+                    "(1, 'cylinder', 'near', 'dial', 0.5, 500, 'twin', '{}', "
+                    "'2026-01-01 00:00:00', 'ok')"
+                )
+            )
+            for tick in range(3):
+                conn.execute(
+                    text(
+                        "INSERT INTO samples (trial_id, tick, v_sent_x, grasp_button, "
+                        "grasp_phase, stale_input, speed_limited, workspace_limited, "
+                        "goal_limited, estop) VALUES (1, :tick, 0.05, false, 'idle', false, "
+                        "false, false, false, false)"
+                    ),
+                    {"tick": tick},
+                )
+        upgrade(engine)
+        assert current_revision(engine) == HEAD
+        columns = [c["name"] for c in inspect(engine).get_columns("samples")]
+        assert columns[-3:] == ["v_measured_x", "v_measured_y", "v_measured_z"]
+        with engine.connect() as conn:
+            rows = conn.execute(
+                text("SELECT v_sent_x, v_measured_x, v_measured_y, v_measured_z FROM samples")
+            ).all()
+        assert [tuple(r) for r in rows] == [(0.05, None, None, None)] * 3
+        downgrade(engine, "0004")
+        columns = [c["name"] for c in inspect(engine).get_columns("samples")]
+        assert "v_measured_x" not in columns
+        with engine.connect() as conn:
+            assert conn.execute(text("SELECT count(*) FROM samples")).scalar_one() == 3
     finally:
         engine.dispose()
