@@ -509,3 +509,26 @@ class Twin:
         )
         self._grasp_v[:] = 0.0
         self._enter(GraspPhase.SUCCEEDED if self._grasp_succeeded else GraspPhase.FAILED)
+
+    # -- a mirror of another arm, and a gripper driven from outside ----------------------
+
+    def show_joints(self, q: npt.ArrayLike) -> None:
+        """Put the arm at joint angles ``q`` (rad, (7,)) without physics or time passing.
+
+        For a kinematic mirror of a real arm (the 3D view of a Gen3): the bodies' poses
+        follow the measured joints; contacts, the object and the controller are not
+        touched. Do not mix with :meth:`step` on the same twin.
+        """
+        s = self._s
+        s.arm_qpos[:] = q
+        mujoco.mj_kinematics(s.model, s.data)
+
+    def command_gripper(self, closed_fraction: float) -> None:
+        """Set the gripper's position command: 0 open ... 1 closed (what a Kortex
+        ``GripperCommand`` in position mode asks for). Takes effect at the next steps."""
+        if not 0.0 <= closed_fraction <= 1.0:
+            raise ValueError(f"closed_fraction must be in [0, 1], got {closed_fraction!r}")
+        s = self._s
+        s.data.ctrl[s.gripper_act] = GRIPPER_OPEN_CTRL + closed_fraction * (
+            GRIPPER_CLOSED_CTRL - GRIPPER_OPEN_CTRL
+        )

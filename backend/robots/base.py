@@ -112,6 +112,36 @@ class Robot(ABC):
         self._require_connection("stop")
         self._stop()
 
+    @property
+    def fault(self) -> str | None:
+        """Why the robot may not move now (what happened and what to do), or None.
+
+        A driver that can fault (the Gen3) stops the arm and keeps the reason until
+        ``clear_faults()``; the control service interrupts a running trial with it.
+        Cheap: the loop reads it every tick. The twin never faults.
+        """
+        return None
+
+    def clear_faults(self) -> None:
+        """Clear the robot's faults: only ever on an explicit request by the experimenter."""
+        self._require_connection("clear_faults")
+        self._clear_faults()
+
+    def emergency_stop(self) -> None:
+        """The emergency stop: stop now and (on an arm that has one) latch its e-stop.
+
+        Leaving it needs ``clear_faults()`` on such an arm. Never blocks.
+        """
+        self._require_connection("emergency_stop")
+        self._emergency_stop()
+
+    def _clear_faults(self) -> None:  # noqa: B027 (a default, not abstract: the twin has none)
+        """Clear faults (default: there are none)."""
+
+    def _emergency_stop(self) -> None:
+        """Latch the emergency stop (default: ``_stop()``)."""
+        self._stop()
+
     def _require_connection(self, call: str) -> None:
         if not self._connected:
             raise RobotNotConnectedError(
