@@ -27,6 +27,7 @@ from backend.bench import bench_loop, bench_sim, human_report
 from backend.control.loop import LoopConfig, RealTimeClock
 from backend.control.scripted_trial import run_scripted_trial
 from backend.inputs.scripted import DialPolicy, ParticipantProfile
+from backend.robots.base import RobotError
 from backend.robots.twin import TwinRobot
 from backend.study.plan import MAX_SEED, Plan, PlanError, check_seed, draw_plan
 from sim.errors import SimError
@@ -198,9 +199,14 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         port=args.port,
         data_dir=args.data_dir,
         robot=args.robot,
+        robot_address=args.robot_address,
         rehearsal=args.rehearsal or None,
         rehearsal_speed=args.rehearsal_speed,
     )
+    if settings.robot == "gen3":
+        from backend.robots.gen3 import load_kortex_api  # noqa: PLC0415
+
+        load_kortex_api()  # before anything starts: one clear message if it is missing
     if settings.rehearsal:
         print(
             f"SoA Lab: REHEARSAL: a scripted participant drives every trial, "
@@ -307,7 +313,18 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--host", default=None, help="listen address (default 127.0.0.1)")
     serve.add_argument("--port", type=int, default=None, help="panel port (default 8000)")
     serve.add_argument("--data-dir", type=Path, default=None, help="default ./data")
-    serve.add_argument("--robot", choices=["twin"], default=None, help="robot driver")
+    serve.add_argument(
+        "--robot",
+        choices=["twin", "gen3", "gen3-emulator"],
+        default=None,
+        help="robot driver (default twin; gen3 needs Kinova's kortex_api, see README)",
+    )
+    serve.add_argument(
+        "--robot-address",
+        default=None,
+        help="the Gen3's IP address (default 192.168.1.10; user and password from "
+        "SOALAB_ROBOT_USERNAME / SOALAB_ROBOT_PASSWORD, default admin/admin)",
+    )
     serve.add_argument(
         "--rehearsal",
         action="store_true",
@@ -392,7 +409,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     try:
         return int(args.func(args))
-    except (SimError, ValueError) as exc:
+    except (SimError, ValueError, RobotError) as exc:
         print(f"soalab: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

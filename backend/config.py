@@ -15,7 +15,7 @@ from typing import Literal
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-RobotName = Literal["twin"]
+RobotName = Literal["twin", "gen3", "gen3-emulator"]
 
 
 def is_loopback(host: str) -> bool:
@@ -42,9 +42,21 @@ class Settings(BaseSettings):
         description="SQLAlchemy URL; default sqlite:///<data_dir>/soalab.db "
         "(PostgreSQL: postgresql+psycopg://user@host/db)",
     )
-    robot: RobotName = Field("twin", description="robot driver")
+    robot: RobotName = Field(
+        "twin",
+        description="robot driver: the MuJoCo twin, a Kinova Gen3 over Kortex, or the Gen3 "
+        "driver against the Kortex emulator",
+    )
+    robot_address: str = Field("192.168.1.10", description="the Gen3's IP address (gen3)")
+    robot_username: str = Field("admin", description="the Gen3's user name (Kinova's default)")
+    robot_password: SecretStr = Field(
+        SecretStr("admin"), description="the Gen3's password (Kinova's default)"
+    )
     control_rate_hz: float | None = Field(
-        None, gt=0, le=2000, description="control loop rate; default: the robot's own (twin 500)"
+        None,
+        gt=0,
+        le=2000,
+        description="control loop rate; default: the robot's own (twin 500, gen3 40)",
     )
     viser_host: str = Field(
         "127.0.0.1", description="address the 3D views listen on (0.0.0.0: every interface)"

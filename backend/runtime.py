@@ -25,16 +25,28 @@ from backend.view.service import ViewService
 
 log = logging.getLogger(__name__)
 
-#: Robot drivers by the name `Settings.robot` takes.
-ROBOTS: dict[str, type[Robot]] = {"twin": TwinRobot}
-
 
 def make_robot(settings: Settings) -> Robot:
-    """The configured robot driver, at the configured control rate (or its own)."""
-    cls = ROBOTS[settings.robot]
-    if settings.control_rate_hz is not None:
-        return cls(control_rate_hz=settings.control_rate_hz)  # type: ignore[call-arg]
-    return cls()
+    """The configured robot driver, at the configured control rate (or its own).
+
+    The Gen3 drivers are imported only when chosen (``gen3`` needs Kinova's package).
+    """
+    rate = settings.control_rate_hz
+    if settings.robot == "twin":
+        return TwinRobot() if rate is None else TwinRobot(control_rate_hz=rate)
+    from backend.robots.gen3 import Gen3Config, Gen3Robot  # noqa: PLC0415
+
+    config = Gen3Config(
+        address=settings.robot_address,
+        username=settings.robot_username,
+        password=settings.robot_password.get_secret_value(),
+        control_rate_hz=Gen3Config.control_rate_hz if rate is None else rate,
+    )
+    if settings.robot == "gen3-emulator":
+        from backend.robots.kortex_emulator.robot import EmulatedGen3  # noqa: PLC0415
+
+        return EmulatedGen3(config)
+    return Gen3Robot(config)
 
 
 class Runtime:

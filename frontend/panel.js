@@ -72,6 +72,10 @@
     await api("POST", "/api/estop/release");
     say("e-stop released", true);
   }));
+  $("clear-faults").addEventListener("click", () => guarded(async () => {
+    const r = await api("POST", "/api/robot/clear-faults");
+    say(r.cleared ? `robot faults cleared (were: ${r.cleared})` : "robot: no fault to clear", true);
+  }));
 
   // --- live state -----------------------------------------------------------------------
   let lastTrialId = null;
@@ -80,6 +84,8 @@
     badge.textContent = s.state;
     badge.className = "badge " + s.state;
     $("estop-release").hidden = !s.estop;
+    $("clear-faults").hidden = !s.robot_fault;
+    $("l-robot").textContent = s.robot_fault ? `${s.robot}: FAULT: ${s.robot_fault}` : (s.robot || "–");
     $("l-trial").textContent = s.trial ? `#${s.trial.id} ${s.trial.task}/${s.trial.goal} ${fmt(s.trial.elapsed_s, 1)} s` : `idle (${s.task}/${s.goal})`;
     $("l-alpha").textContent = s.alpha_blinded ? "blind (perception test)" : fmt(s.alpha, 2);
     $("l-tcp").textContent = s.p_tcp ? s.p_tcp.map((v) => fmt(v, 3)).join(", ") : "–";
@@ -89,6 +95,7 @@
     $("l-age").textContent = s.input_age_s === null || s.input_age_s === undefined ? "none" : fmt(s.input_age_s * 1000, 0);
     const flags = [];
     if (s.estop) flags.push("E-STOP");
+    if (s.robot_fault) flags.push("robot fault");
     if (s.stale_input && s.trial) flags.push("stale input");
     if (s.speed_limited) flags.push("speed limit");
     if (s.workspace_limited) flags.push("workspace limit");

@@ -25,6 +25,7 @@ from backend.api.schemas import (
 )
 from backend.control.realtime import normal_priority
 from backend.control.service import ServiceError, TrialSpec
+from backend.robots.base import RobotError
 from backend.runtime import Runtime
 from sim.tasks import EXPERIMENTAL_TASKS, TASK_NAMES, TRAINING_TASKS, goal_names
 
@@ -45,7 +46,7 @@ router = APIRouter(prefix="/api", dependencies=[Depends(require_experimenter)])
 public = APIRouter(prefix="/api")
 
 
-def _conflict(exc: ServiceError) -> HTTPException:
+def _conflict(exc: ServiceError | RobotError) -> HTTPException:
     return HTTPException(status.HTTP_409_CONFLICT, str(exc))
 
 
@@ -194,6 +195,16 @@ def release_estop(rt: RuntimeDep) -> dict[str, bool]:
     """Release the emergency stop."""
     rt.service.release_estop()
     return {"estop": False}
+
+
+@router.post("/robot/clear-faults")
+def clear_robot_faults(rt: RuntimeDep) -> dict[str, str | None]:
+    """Clear the robot's faults (the experimenter's explicit action; logged as an event)."""
+    try:
+        cleared = rt.service.clear_robot_faults()
+    except (ServiceError, RobotError) as exc:
+        raise _conflict(exc) from exc
+    return {"cleared": cleared}
 
 
 @router.get("/export")

@@ -204,6 +204,8 @@ class ControlService:
         #: Receipt-to-use latency of each new input (s): its age at the first tick using it.
         self.input_latency_s: deque[float] = deque(maxlen=30_000)
         self._last_t_read = math.nan
+        #: The robot's fault the control thread has seen (and recorded), or None.
+        self._robot_fault: str | None = None
         self._missed_at_reset = 0
         self._missed_waiting_at_reset = 0
         self._ticks_at_reset = 0
@@ -332,6 +334,9 @@ class ControlService:
             )
         if self.loop.halted:
             raise ServiceError("the emergency stop is engaged; release it first")
+        fault = self.robot.fault
+        if fault is not None:
+            raise ServiceError(f"the robot is in fault: {fault}")
         trial_id = self.store.create_trial(
             spec,
             robot=self.robot.name,
@@ -343,6 +348,8 @@ class ControlService:
         def begin() -> int:
             if self._trial is not None:
                 raise ServiceError(f"trial {self._trial.trial_id} is still running")
+            if self.robot.fault is not None:
+                raise ServiceError(f"the robot is in fault: {self.robot.fault}")
             self._setup_scene(spec.task, spec.goal)
             fixed = spec.alpha if spec.alpha_mode == "fixed" else None
             self.loop.set_alpha_mode(fixed, spec.alpha)
@@ -393,6 +400,7 @@ class ControlService:
         self.loop.halted = True  # effective at the next tick even if the queue is busy
 
         def engage() -> None:
+            self.robot.emergency_stop()  # the arm's own e-stop, where it has one
             self.store.add_event(
                 "estop", trial_id=self._trial_id(), t=self.clock.now(), detail={"engaged": True}
             )
@@ -411,6 +419,28 @@ class ControlService:
             )
 
         self.submit(release).result(timeout_s)
+
+    def clear_robot_faults(self, timeout_s: float = 2.0) -> str | None:
+        """Clear the robot's faults: the experimenter's explicit action, recorded as an event.
+
+        Returns the fault that was cleared (None if there was none). The driver clears
+        them on the arm asynchronously; the panel shows the arm's state after it.
+        """
+
+        def clear() -> str | None:
+            fault = self.robot.fault
+            log.warning("robot faults cleared by the experimenter (fault was: %s)", fault)
+            self.robot.clear_faults()
+            self.store.add_event(
+                "robot_faults_cleared",
+                trial_id=self._trial_id(),
+                t=self.clock.now(),
+                detail={"fault": fault},
+            )
+            return fault
+
+        result: str | None = self.submit(clear).result(timeout_s)
+        return result
 
     # --- on the control thread ---------------------------------------------------------
 
@@ -481,6 +511,9 @@ class ControlService:
             span = times[-1] - times[0]
             self.loop_hz = (len(times) - 1) / span if span > 0 else math.nan
             times.clear()
+        fault = self.robot.fault
+        if fault is not self._robot_fault:
+            self._robot_fault_changed(fault)
         trial = self._trial
         if trial is None:
             self._prev = s
@@ -514,6 +547,18 @@ class ControlService:
                 add(kind, trial_id=tid, t=s.t, detail={"phase": s.grasp_phase})
         if s.grasp_phase in ("succeeded", "failed"):
             self._end_trial_now("ok", s.grasp_phase == "succeeded")
+
+    def _robot_fault_changed(self, fault: str | None) -> None:
+        """Record a new robot fault (or its clearing); a fault interrupts the running trial."""
+        self._robot_fault = fault
+        if fault is None:
+            return
+        log.error("robot fault: %s", fault)
+        self.store.add_event(
+            "robot_fault", trial_id=self._trial_id(), t=self.clock.now(), detail={"reason": fault}
+        )
+        if self._trial is not None:
+            self._end_trial_now("interrupted")
 
     def _lease_changed(self, old: str | None, new: str | None, reason: str) -> None:
         self.store.add_event(
@@ -616,6 +661,8 @@ class ControlService:
             "alpha": self.loop.alpha,
             "alpha_blinded": self.blind,
             "rehearsal": self.rehearsal,
+            "robot": self.robot.name,
+            "robot_fault": self.robot.fault,
         }
         if s is not None:
             goal_distance = float(np.linalg.norm(self.loop.p_goal - s.p_tcp))

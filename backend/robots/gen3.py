@@ -286,6 +286,18 @@ class Gen3Robot(Robot):
             return None
         return self._arm_states.get(m.active_state, str(m.active_state))
 
+    def set_gripper(self, closed_fraction: float) -> None:
+        """Ask for the gripper at ``closed_fraction`` (0 open ... 1 closed); never blocks.
+
+        The driver thread sends it (``GripperCommand`` in position mode) only when it
+        differs from the last value sent by more than ``gripper_deadband`` (or reaches
+        fully open or closed), and at most ``gripper_rate_hz`` times a second.
+        """
+        if not 0.0 <= closed_fraction <= 1.0:
+            raise ValueError(f"closed_fraction must be in [0, 1], got {closed_fraction!r}")
+        self._gripper_target = float(closed_fraction)
+        self._wake.set()
+
     def _raise_fault(self, reason: str) -> None:
         with self._fault_lock:
             if self._fault is None:
@@ -533,7 +545,8 @@ class Gen3Robot(Robot):
                     finger.value = target
                     base.SendGripperCommand(grip)
                     self.gripper_commands_sent += 1
-                    last_gripper, last_gripper_t = target, now
+                    # From when the call returned: a thread held off before it cannot burst.
+                    last_gripper, last_gripper_t = target, time.monotonic()
             except Exception as exc:
                 self._raise_fault(
                     f"the arm refused a command ({type(exc).__name__}: {exc}); it is stopped. "
@@ -571,7 +584,7 @@ class Gen3Robot(Robot):
         if self._mirror is not None:
             self._mirror.reset(task, goal)
         self._grasp_phase, self._grasp_succeeded = GraspPhase.IDLE, None
-        self._gripper_target = 0.0
+        self.set_gripper(0.0)
         # Hold the orientation of the first feedback after the scene is set (<= 0.1 s).
         deadline = asked + 0.1
         while (
@@ -673,7 +686,7 @@ class Gen3Robot(Robot):
         if phase is GraspPhase.APPROACH:
             v, dist = self._servo(m, cfg.approach_speed_m_s)
             if dist < cfg.grasp_arrive_m or elapsed >= cfg.grasp_move_timeout_s:
-                self._gripper_target = 1.0
+                self.set_gripper(1.0)
                 self._gripper_trace.clear()
                 self._enter(GraspPhase.CLOSE)
                 return _ZERO

@@ -63,6 +63,9 @@ EVENT_KINDS: Final = (
     "input_rejected",
     "trial_start",
     "trial_end",
+    # A robot driver's fault (the Gen3's), and the experimenter's explicit clearing of it.
+    "robot_fault",
+    "robot_faults_cleared",
     # The study runner (``session_id`` set): every step action, deviations included.
     "session_start",
     "step_action",
