@@ -22,9 +22,11 @@ feedback joints are deg (-> rad), the tool pose m and Euler deg (-> quaternion o
 SoA Lab's TCP frame, see ``kortex_frames``), the gripper 0-100 % (-> opening m).
 
 Faults: an exception from a call, a lost router (its error callback), a fault
-bank bit, an arm state other than servoing-ready, or feedback older than
-``feedback_timeout_s`` stops the arm and sets ``fault`` (what happened and what
-to do); nothing moves until the experimenter clears it (``clear_faults``, the
+bank bit, an arm state other than servoing-ready, or no feedback for
+``feedback_lost_s`` stops the arm and sets ``fault`` (what happened and what
+to do); nothing moves until the experimenter clears it. Feedback older than
+``feedback_timeout_s`` (a host that held the feedback thread off) only holds
+the arm still until fresh feedback arrives (``clear_faults``, the
 panel's "Clear robot faults"). Faults are never cleared silently.
 
 Names from Kinova's Kortex API reference and examples. Uncertain and marked
@@ -137,7 +139,10 @@ class Gen3Config:
     orientation_gain_per_s: float = 2.0
     orientation_deadband_deg: float = 0.5
     command_timeout_s: float = 0.1
+    #: Feedback older than this: the arm is sent no motion (held) until it is fresh again.
     feedback_timeout_s: float = 0.1
+    #: Feedback older than this: a fault (the connection is as good as lost).
+    feedback_lost_s: float = 1.0
     workspace: Workspace = field(default_factory=_default_workspace)
     workspace_brake_s: float = 0.2
     gripper_rate_hz: float = 10.0
@@ -163,6 +168,7 @@ class Gen3Config:
             "w_max_deg_s": 0 <= self.w_max_deg_s <= 0.5 * ARM_ANGULAR_LIMIT_DEG_S,
             "command_timeout_s": 0 < self.command_timeout_s <= 0.5,
             "feedback_timeout_s": 0 < self.feedback_timeout_s <= 0.5,
+            "feedback_lost_s": self.feedback_timeout_s <= self.feedback_lost_s <= 5.0,
             "workspace_brake_s": self.workspace_brake_s > 0,
             "gripper_rate_hz": 0 < self.gripper_rate_hz <= 10,
             "gripper_deadband": 0 <= self.gripper_deadband < 0.5,
@@ -263,6 +269,7 @@ class Gen3Robot(Robot):
         self.stops_sent = 0
         self.gripper_commands_sent = 0
         self.feedback_frames = 0
+        self.stale_feedback_ticks = 0
 
     # --- the interface's extras -----------------------------------------------------------
 
@@ -616,12 +623,16 @@ class Gen3Robot(Robot):
         cfg = self.config
         m = self._measured
         now = time.monotonic()
-        if m is not None and now - m.t_asked > cfg.feedback_timeout_s:
+        age = math.inf if m is None else now - m.t_asked
+        if age > cfg.feedback_lost_s:
             self._raise_fault(
-                f"the arm's feedback is {1e3 * (now - m.t_asked):.0f} ms old; it is stopped. "
+                f"no feedback from the arm for {1e3 * age:.0f} ms; it is stopped. "
                 "Check the cable and the arm, then restart the service"
             )
-        if self._fault is not None or m is None:
+        if self._fault is not None or m is None or age > cfg.feedback_timeout_s:
+            # Stale feedback: no motion on it (a hiccup of the host is not yet a fault).
+            if age > cfg.feedback_timeout_s:
+                self.stale_feedback_ticks += 1
             self._post(_ZERO)
             return np.zeros(3)
         p: Vec3 = (float(m.p[0]), float(m.p[1]), float(m.p[2]))

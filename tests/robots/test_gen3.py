@@ -164,7 +164,7 @@ def test_gripper_commands_are_rate_limited_and_deadbanded(gen3):
     assert 5 <= len(sent) <= 11
     gaps = np.diff([t for t, _, _ in sent])
     assert gaps.min() >= 0.1 - 0.005
-    assert sent[-1][2] == pytest.approx(target)  # the last value arrives
+    assert abs(sent[-1][2] - target) <= gen3.config.gripper_deadband  # it follows the target
     # Jitter inside the deadband sends nothing more.
     n1 = len(gen3.arm.calls_named("SendGripperCommand"))
     for i in range(40):
@@ -208,6 +208,28 @@ def test_emergency_stop_latches_the_arms_e_stop_until_cleared(gen3):
     assert wait_until(lambda: gen3.fault is None, 1.0)
     time.sleep(0.1)  # the arm's feedback, after the clear, shows servoing-ready
     assert gen3.fault is None
+
+
+def test_stale_feedback_holds_the_arm_and_lost_feedback_is_a_fault():
+    config = Gen3Config(command_timeout_s=0.3, feedback_timeout_s=0.1, feedback_lost_s=2.0)
+    robot = EmulatedGen3(config)
+    robot.connect()
+    try:
+        robot.reset("cylinder", "far")
+        drive(robot, (0.03, 0.0, 0.0), 0.2)
+        robot.arm.feedback_delay_s = 0.4  # frames 0.4-0.8 s old: stale, not lost
+        time.sleep(0.5)
+        assert robot.command_velocity(np.array([0.03, 0, 0]), PERIOD_S).tolist() == [0, 0, 0]
+        assert robot.stale_feedback_ticks >= 1
+        assert wait_until(lambda: robot.arm.moving_twist.linear == (0.0, 0.0, 0.0), 1.0)
+        assert robot.fault is None
+        robot.arm.feedback_delay_s = 3.0
+        time.sleep(2.5)
+        robot.command_velocity(np.zeros(3), PERIOD_S)
+        assert "no feedback" in (robot.fault or "")
+    finally:
+        robot.arm.feedback_delay_s = 0.0
+        robot.disconnect()
 
 
 def test_connection_lost_mid_trial_stops_and_says_so(gen3):

@@ -102,6 +102,8 @@ class EmulatedArm:
         self._thread: threading.Thread | None = None
         self._running = threading.Event()
         self._t0 = time.monotonic()
+        #: How long ``RefreshFeedback`` takes to answer (s): a slow or congested network.
+        self.feedback_delay_s = 0.0
         #: Every call the clients made, as (monotonic time s, name, detail): for tests.
         self.calls: list[tuple[float, str, Any]] = []
         self.sessions: list[Any] = []
@@ -277,6 +279,8 @@ class EmulatedArm:
 
     def refresh_feedback(self) -> Any:
         self.check_connection("RefreshFeedback")
+        if self.feedback_delay_s > 0:
+            time.sleep(self.feedback_delay_s)
         snap = self._feedback
         assert snap is not None
         pose, theta, v_lin, w_deg, q_deg, dq_deg, grip, state, bank_a, bank_b = snap
