@@ -8,12 +8,15 @@ import threading
 import time
 
 import websockets.sync.client
+from playwright.sync_api import Browser, expect
 
 from backend.control.service import wait_until
 from tests.e2e.conftest import start_server
 
 
-def test_a_trial_runs_on_the_gen3_driver_and_an_e_stop_needs_the_explicit_clear(tmp_path):
+def test_a_trial_runs_on_the_gen3_driver_and_an_e_stop_needs_the_explicit_clear(
+    tmp_path, browser: Browser
+):
     data = tmp_path / "data"
     server = start_server(data, tmp_path / "server.log", env={"SOALAB_ROBOT": "gen3-emulator"})
     stop_driving = threading.Event()
@@ -47,16 +50,25 @@ def test_a_trial_runs_on_the_gen3_driver_and_an_e_stop_needs_the_explicit_clear(
             driver.join(5)
             assert api.post("/api/trials/current/stop").status_code == 200
 
-            # E-STOP: the arm's own e-stop latches; a trial needs the explicit clear.
-            assert api.post("/api/estop").status_code == 200
-            assert wait_until(lambda: api.get("/api/state").json()["robot_fault"], 5.0)
+            # E-STOP in the panel: the arm's own e-stop latches; a trial needs the clear.
+            page = browser.new_page()
+            page.goto(server.base_url + "/")
+            expect(page.get_by_test_id("state")).to_have_text("idle", timeout=20_000)
+            expect(page.get_by_test_id("clear-faults")).to_be_hidden()
+            page.get_by_test_id("estop").click()
+            expect(page.get_by_test_id("live-robot")).to_contain_text(
+                "emergency stop", timeout=10_000
+            )
+            expect(page.get_by_test_id("live-robot")).to_contain_text("Clear robot faults")
             assert "emergency stop" in api.get("/api/state").json()["robot_fault"]
-            assert api.post("/api/estop/release").status_code == 200
+            page.get_by_role("button", name="Release e-stop").click()
+            expect(page.get_by_test_id("state")).to_have_text("idle", timeout=10_000)
             refused = api.post("/api/trials", json={"task": "cylinder", "goal": "far"})
             assert refused.status_code == 409 and "fault" in refused.text
-            cleared = api.post("/api/robot/clear-faults")
-            assert cleared.status_code == 200 and "emergency stop" in cleared.json()["cleared"]
-            assert wait_until(lambda: api.get("/api/state").json()["robot_fault"] is None, 5.0)
+            page.get_by_test_id("clear-faults").click()
+            expect(page.get_by_test_id("clear-faults")).to_be_hidden(timeout=10_000)
+            assert api.get("/api/state").json()["robot_fault"] is None
+            page.close()
             again = api.post("/api/trials", json={"task": "cylinder", "goal": "far"})
             assert again.status_code == 201, again.text
             assert api.post("/api/trials/current/stop").status_code == 200

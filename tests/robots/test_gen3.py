@@ -97,9 +97,12 @@ def test_orientation_is_held_by_a_small_correction_in_deg_s(gen3):
         out = np.empty(4)
         mujoco.mju_mulQuat(out, turn, ref)
         ref[:] = out
-    time.sleep(0.4)
-    err0 = math.degrees(np.linalg.norm(rotation_vector(hold, gen3.read_state().quat_tcp)))
-    assert err0 == pytest.approx(6.0, abs=1.0)
+
+    def error_deg() -> float:
+        return math.degrees(np.linalg.norm(rotation_vector(hold, gen3.read_state().quat_tcp)))
+
+    assert wait_until(lambda: error_deg() > 5.5, 5.0)  # the arm has followed the push
+    err0 = error_deg()
     drive(gen3, (0.0, 0.02, 0.0), 1.5)
     first = twists(gen3)[0][1]
     # The correction is about gain x error in deg/s (~ -12 deg/s about z), not rad/s.
