@@ -60,6 +60,9 @@ class EventKind(StrEnum):
     INPUT_REJECTED = "input_rejected"
     TRIAL_START = "trial_start"
     TRIAL_END = "trial_end"
+    # A robot driver's fault (the Gen3's), and the experimenter's explicit clearing of it.
+    ROBOT_FAULT = "robot_fault"
+    ROBOT_FAULTS_CLEARED = "robot_faults_cleared"
     # The study runner's (``session_id`` set): every step action, deviations included.
     SESSION_START = "session_start"
     STEP_ACTION = "step_action"

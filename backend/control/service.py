@@ -257,6 +257,8 @@ class ControlService:
         #: Receipt-to-use latency of each new input (s): its age at the first tick using it.
         self.input_latency_s: deque[float] = deque(maxlen=30_000)
         self._last_t_read = math.nan
+        #: The robot's fault the control thread has seen (and recorded), or None.
+        self._robot_fault: str | None = None
         self._missed_at_reset = 0
         self._missed_waiting_at_reset = 0
         self._ticks_at_reset = 0
@@ -443,6 +445,9 @@ class ControlService:
             )
         if self.loop.halted:
             raise ServiceError("the emergency stop is engaged; release it first")
+        fault = self.robot.fault
+        if fault is not None:
+            raise ServiceError(f"the robot is in fault: {fault}")
         dial_problem = self.dial_start_problem(spec)
         if dial_problem is not None and not override_dial:
             raise DialNotAtStartError(dial_problem)
@@ -458,6 +463,8 @@ class ControlService:
         def begin() -> tuple[int, deque[Sample]]:
             if self._trial is not None:
                 raise ServiceError(f"trial {self._trial.trial_id} is still running")
+            if self.robot.fault is not None:
+                raise ServiceError(f"the robot is in fault: {self.robot.fault}")
             armed = self._armed
             if armed is None or armed.spec != spec:
                 armed = self._arm_now(spec, None)
@@ -467,7 +474,10 @@ class ControlService:
             pre = armed.samples  # handed to the writer by the caller: a tick must stay short
             for t, change in armed.alpha_changes:
                 self.store.add_event(
-                    "alpha_change", trial_id=trial_id, t=t, detail={**change, "before_start": True}
+                    EventKind.ALPHA_CHANGE,
+                    trial_id=trial_id,
+                    t=t,
+                    detail={**change, "before_start": True},
                 )
             self._armed = None
             self._recorder.target = recorder
@@ -535,6 +545,7 @@ class ControlService:
         self.loop.halted = True  # effective at the next tick even if the queue is busy
 
         def engage() -> None:
+            self.robot.emergency_stop()  # the arm's own e-stop, where it has one
             self.store.add_event(
                 EventKind.ESTOP,
                 trial_id=self._trial_id(),
@@ -556,6 +567,28 @@ class ControlService:
             )
 
         self.submit(release).result(timeout_s)
+
+    def clear_robot_faults(self, timeout_s: float = 2.0) -> str | None:
+        """Clear the robot's faults: the experimenter's explicit action, recorded as an event.
+
+        Returns the fault that was cleared (None if there was none). The driver clears
+        them on the arm asynchronously; the panel shows the arm's state after it.
+        """
+
+        def clear() -> str | None:
+            fault = self.robot.fault
+            log.warning("robot faults cleared by the experimenter (fault was: %s)", fault)
+            self.robot.clear_faults()
+            self.store.add_event(
+                EventKind.ROBOT_FAULTS_CLEARED,
+                trial_id=self._trial_id(),
+                t=self.clock.now(),
+                detail={"fault": fault},
+            )
+            return fault
+
+        result: str | None = self.submit(clear).result(timeout_s)
+        return result
 
     # --- on the control thread ---------------------------------------------------------
 
@@ -669,11 +702,14 @@ class ControlService:
             span = times[-1] - times[0]
             self.loop_hz = (len(times) - 1) / span if span > 0 else math.nan
             times.clear()
+        fault = self.robot.fault
+        if fault is not self._robot_fault:
+            self._robot_fault_changed(fault)
         if self.loop.grasp_refusals != self._grasp_refusals_seen:
             self._grasp_refusals_seen = self.loop.grasp_refusals
             refusal = self.loop.last_grasp_refusal
             self.store.add_event(
-                "grasp_refused",
+                EventKind.GRASP_REFUSED,
                 trial_id=self._trial_id(),
                 t=s.t,
                 detail={
@@ -734,11 +770,26 @@ class ControlService:
         # The loop calls this once per run of refused reads (its source returned something
         # that is not a valid InputState); add_event only enqueues, as the tick requires.
         self.store.add_event(
-            "input_rejected",
+            EventKind.INPUT_REJECTED,
             trial_id=self._trial_id(),
             t=t,
             detail={"client": "control loop", "count": 1, "error": reason},
         )
+
+    def _robot_fault_changed(self, fault: str | None) -> None:
+        """Record a new robot fault (or its clearing); a fault interrupts the running trial."""
+        self._robot_fault = fault
+        if fault is None:
+            return
+        log.error("robot fault: %s", fault)
+        self.store.add_event(
+            EventKind.ROBOT_FAULT,
+            trial_id=self._trial_id(),
+            t=self.clock.now(),
+            detail={"reason": fault},
+        )
+        if self._trial is not None:
+            self._end_trial_now("interrupted")
 
     def _lease_changed(self, old: str | None, new: str | None, reason: str) -> None:
         self.store.add_event(
@@ -846,6 +897,8 @@ class ControlService:
             "rehearsal": self.rehearsal,
             "armed": None if armed is None else self._armed_out(armed),
             "dial": self._dial_out(),
+            "robot": self.robot.name,
+            "robot_fault": self.robot.fault,
         }
         if s is not None:
             goal_distance = float(np.linalg.norm(self.loop.p_goal - s.p_tcp))
