@@ -174,14 +174,20 @@ class InputHub:
                 self._latest = None
                 self._set_driver(None, "released")
 
-    def put(self, client: str, fields: Mapping[str, Any]) -> InputState:
+    def put(
+        self, client: str, fields: Mapping[str, Any], *, t_read: float | None = None
+    ) -> InputState:
         """Take one input message from ``client``; returns the stamped state.
 
-        Raises ``NotDriverError`` when ``client`` does not hold the lease and
-        ``InvalidInputError`` for a malformed message; neither changes anything.
+        The input is stamped with its receipt time, or with ``t_read`` (loop
+        clock, s) from a source that knows when its device read it (the
+        server devices: the kernel's event time); a time later than now is
+        taken as now. Raises ``NotDriverError`` when ``client`` does not hold
+        the lease and ``InvalidInputError`` for a malformed message; neither
+        changes anything.
         """
-        t_read = self._now()
-        state = parse_input(fields, t_read)
+        now = self._now()
+        state = parse_input(fields, now if t_read is None else min(t_read, now))
         absolute, epoch = parse_dial(fields)
         with self._lock:
             if self._driver != client:
@@ -196,6 +202,16 @@ class InputHub:
                 state = dataclasses.replace(state, alpha=self._dial_alpha)
             self._latest = state
         return state
+
+    def drop_input(self, client: str) -> None:
+        """Forget the newest input of ``client``, which keeps the lease (its device is gone).
+
+        The loop then has no input and holds the arm still until ``client``
+        sends again.
+        """
+        with self._lock:
+            if self._driver == client:
+                self._latest = None
 
     def reset_dial(self, alpha: float) -> int:
         """Start the dial at ``alpha`` (a trial is armed); returns the new dial epoch.
