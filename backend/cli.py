@@ -4,6 +4,7 @@
 ``soalab export``     every table as CSV with its codebook
 ``soalab simulate``   one scripted trial on the MuJoCo twin, summarized
 ``soalab plan``       the study plan a participant with a given seed gets
+``soalab devices``    input devices on this computer: axes, buttons, live values (Linux)
 ``soalab bench loop`` the 500 Hz real-time loop's timing
 ``soalab bench sim``  a scripted trial as fast as possible (real-time factor)
 
@@ -198,9 +199,14 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         port=args.port,
         data_dir=args.data_dir,
         robot=args.robot,
+        input=args.input,
         rehearsal=args.rehearsal or None,
         rehearsal_speed=args.rehearsal_speed,
     )
+    if settings.input == "server":
+        from backend.runtime import check_server_input  # noqa: PLC0415
+
+        check_server_input()
     if settings.rehearsal:
         print(
             f"SoA Lab: REHEARSAL: a scripted participant drives every trial, "
@@ -209,7 +215,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         )
     print(
         f"SoA Lab: experimenter panel on http://{settings.host}:{settings.port}/ "
-        f"(robot {settings.robot}, data in {settings.data_dir.resolve()})",
+        f"(robot {settings.robot}, input {settings.input}, "
+        f"data in {settings.data_dir.resolve()})",
         flush=True,
     )
     logging.getLogger("backend").setLevel(logging.INFO)  # a service logs its life cycle
@@ -227,6 +234,59 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         timeout_graceful_shutdown=5,
     )
     return 0
+
+
+def devices_report(listing: Any, emit: Callable[[str], None]) -> None:
+    """Write a ``DeviceListing`` for a person: each device, its role, axes and buttons."""
+    for d in listing.devices:
+        role = d["role"] or "not used (keyboard, mouse or other)"
+        emit(f"{d['path']}  {d['key']}  [{role}]")
+        for a in d["axes"]:
+            emit(
+                f"    axis {a['code']:>2} {a['name']:<14} {a['value']:>6}  "
+                f"(min {a['min']}, max {a['max']}, flat {a['flat']})"
+            )
+        if d["relative"]:
+            emit(f"    relative: {', '.join(d['relative'])}")
+        if d["buttons"]:
+            held = [b["name"] for b in d["buttons"] if b["pressed"]]
+            emit(
+                f"    {len(d['buttons'])} buttons "
+                f"(0 is {d['buttons'][0]['name']}); held: {', '.join(held) or 'none'}"
+            )
+    if listing.unreadable:
+        emit(f"not readable by this user: {', '.join(listing.unreadable)}")
+    if listing.problem:
+        emit(f"no devices listed: {listing.problem}")
+
+
+def _cmd_devices(args: argparse.Namespace) -> int:
+    import time  # noqa: PLC0415
+
+    from backend.runtime import check_server_input  # noqa: PLC0415
+
+    check_server_input()
+    from backend.inputs.server_devices import list_input_devices  # noqa: PLC0415
+
+    while True:
+        listing = list_input_devices(args.input_dir)
+        if args.json:
+            print(
+                json.dumps(
+                    {
+                        "devices": listing.devices,
+                        "unreadable": listing.unreadable,
+                        "problem": listing.problem,
+                    }
+                )
+            )
+        else:
+            devices_report(listing, print)
+        if not args.watch:
+            return 0 if listing.devices else 1
+        time.sleep(args.watch)
+        if not args.json:
+            print()
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
@@ -309,6 +369,13 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--data-dir", type=Path, default=None, help="default ./data")
     serve.add_argument("--robot", choices=["twin"], default=None, help="robot driver")
     serve.add_argument(
+        "--input",
+        choices=["page", "server"],
+        default=None,
+        help="page: a browser tab's gamepad or keyboard (default); server: the stick and "
+        "dial plugged into this computer (Linux, see `soalab devices`)",
+    )
+    serve.add_argument(
         "--rehearsal",
         action="store_true",
         help="a scripted participant drives every trial: a dry run of the protocol",
@@ -338,6 +405,16 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--seed", type=_seed, required=True, help=f"0 to {MAX_SEED}")
     plan.add_argument("--json", action="store_true", help="print only the plan as one JSON line")
     plan.set_defaults(func=_cmd_plan)
+
+    devices = sub.add_parser(
+        "devices", help="input devices on this computer: axes, buttons, live values (Linux)"
+    )
+    devices.add_argument("--json", action="store_true", help="one JSON object per listing")
+    devices.add_argument(
+        "--watch", type=_positive(float), default=None, metavar="S", help="list again every S s"
+    )
+    devices.add_argument("--input-dir", default="/dev/input", help=argparse.SUPPRESS)
+    devices.set_defaults(func=_cmd_devices)
 
     bench = sub.add_parser("bench", help="benchmarks").add_subparsers(dest="bench", required=True)
     loop = bench.add_parser("loop", help="the real-time control loop on the twin")

@@ -16,6 +16,9 @@ from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 RobotName = Literal["twin"]
+#: Where the participant's stick and dial are read: a browser page, or the service's own
+#: computer (Linux, python-evdev).
+InputName = Literal["page", "server"]
 
 
 def is_loopback(host: str) -> bool:
@@ -43,6 +46,18 @@ class Settings(BaseSettings):
         "(PostgreSQL: postgresql+psycopg://user@host/db)",
     )
     robot: RobotName = Field("twin", description="robot driver")
+    input: InputName = Field(
+        "page",
+        description="where the participant's stick and dial are read: page (a browser tab's "
+        "gamepad or keyboard) or server (devices plugged into this computer; Linux)",
+    )
+    server_dial_steps: int | None = Field(
+        None,
+        ge=1,
+        le=100_000,
+        description="with input server: a relative encoder's steps for alpha's full range "
+        "(default: the encoder's own, PowerMate 100, ShuttleXpress 20)",
+    )
     control_rate_hz: float | None = Field(
         None, gt=0, le=2000, description="control loop rate; default: the robot's own (twin 500)"
     )

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from backend.config import Settings
 from backend.control.loop import LoopConfig, RealTimeClock
@@ -23,7 +23,46 @@ from backend.study.service import StudyService
 from backend.study.store import StudyStore
 from backend.view.service import ViewService
 
+if TYPE_CHECKING:
+    from backend.inputs.server_devices import ServerDevices
+
 log = logging.getLogger(__name__)
+
+
+class ServerInputUnavailableError(ValueError):
+    """``--input server`` was asked for where python-evdev cannot run."""
+
+
+def check_server_input() -> None:
+    """Raise ``ServerInputUnavailableError`` unless python-evdev can be imported here."""
+    try:
+        import backend.inputs.server_devices  # noqa: F401, PLC0415
+    except ImportError as exc:
+        raise ServerInputUnavailableError(
+            f"--input server reads the stick and dial with python-evdev, which runs on Linux "
+            f"only and cannot be imported here ({exc}); use --input page (a browser tab)"
+        ) from exc
+
+
+def make_server_devices(
+    settings: Settings, service: ControlService, mappings: GamepadMappings
+) -> ServerDevices:
+    """The server's input devices feeding ``service``'s hub (not started yet).
+
+    python-evdev is imported here only, so that a service reading a page's
+    input starts on a machine without it (macOS, Windows).
+    """
+    check_server_input()
+    from backend.inputs.server_devices import EVDEV_OS, ServerDevices  # noqa: PLC0415
+
+    return ServerDevices(
+        service.hub,
+        service.clock.now,
+        mapping_for=lambda key: mappings.get(key, EVDEV_OS),
+        speed=settings.rehearsal_speed,
+        dial_steps=settings.server_dial_steps,
+    )
+
 
 #: Robot drivers by the name `Settings.robot` takes.
 ROBOTS: dict[str, type[Robot]] = {"twin": TwinRobot}
@@ -42,6 +81,8 @@ class Runtime:
 
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
+        if settings.input == "server":
+            check_server_input()  # before anything opens: a clear error, nothing to undo
         settings.data_dir.mkdir(parents=True, exist_ok=True)
         self.store = DatabaseTrialStore.open(
             settings.resolved_database_url, commit_interval_s=settings.commit_interval_s
@@ -66,6 +107,11 @@ class Runtime:
             rehearsal=settings.rehearsal,
             cpu_wakeup_latency_us=settings.cpu_wakeup_latency_us,
         )
+        self.server_devices: ServerDevices | None = (
+            make_server_devices(settings, self.service, self.mappings)
+            if settings.input == "server"
+            else None
+        )
         self.study = StudyService(StudyStore(self.store.engine), self.service)
         cut = self.study.recover()
         if cut:
@@ -77,6 +123,8 @@ class Runtime:
     def start(self) -> Runtime:
         """Start the control loop and the 3D views."""
         self.service.start()
+        if self.server_devices is not None:
+            self.server_devices.start()
         try:
             self.view = ViewService.start(
                 self.service,
@@ -86,6 +134,8 @@ class Runtime:
                 alpha_blind=lambda: self.service.blind,
             )
         except BaseException:
+            if self.server_devices is not None:
+                self.server_devices.stop()
             self.service.shutdown()
             self.store.close()
             raise
@@ -105,6 +155,8 @@ class Runtime:
     def stop(self) -> None:
         """Close the running trial as interrupted, stop the arm, flush and close storage."""
         try:
+            if self.server_devices is not None:
+                self.server_devices.stop()
             if self.view is not None:
                 self.view.stop()
         finally:
@@ -121,6 +173,9 @@ class Runtime:
     def state(self) -> dict[str, Any]:
         """The live state for the panel."""
         out = self.service.snapshot()
+        out["input"] = self.settings.input
+        if self.server_devices is not None:
+            out["server_devices"] = self.server_devices.status
         if self.view is not None:
             out["view"] = self.view.stats()
         return out

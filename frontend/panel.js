@@ -100,9 +100,18 @@
     $("l-safety").textContent = flags.length ? flags.join(", ") : "ok";
     $("l-grasp").textContent = (s.grasp_phase || "–") +
       (s.goal_distance_m === undefined ? "" : ` · ${fmt(s.goal_distance_m * 100, 1)} cm to goal`);
-    $("l-driver").textContent = s.driver || "nobody";
+    $("l-driver").textContent = (s.driver || "nobody") + serverDevicesText(s.server_devices);
     const trialId = s.trial ? s.trial.id : null;
     if (trialId !== lastTrialId) { lastTrialId = trialId; refreshTrials(); }
+  }
+
+  // The stick and dial read by the service itself (`--input server`): what serves, what is gone.
+  function serverDevicesText(sd) {
+    if (!sd) return "";
+    const parts = sd.devices.map((d) => `${d.role}: ${d.key}`);
+    for (const [role, key] of Object.entries(sd.missing)) parts.push(`${role} UNPLUGGED: ${key}`);
+    if (!parts.length) parts.push("no stick found: plug it in (see `soalab devices`)");
+    return ` · ${parts.join(" · ")}`;
   }
 
   // --- trials -----------------------------------------------------------------------------

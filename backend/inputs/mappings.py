@@ -32,6 +32,11 @@ class GamepadMappings:
         with self._lock:
             return list(self._items.values())
 
+    def get(self, gamepad_id: str, os_name: str) -> GamepadMapping | None:
+        """The saved mapping of one joystick on one OS, if any."""
+        with self._lock:
+            return self._items.get((gamepad_id, os_name))
+
     def save(self, mapping: GamepadMapping) -> None:
         """Save ``mapping``, replacing the one for the same joystick and OS."""
         with self._lock:

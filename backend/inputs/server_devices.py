@@ -624,7 +624,10 @@ def _abs_infos(device: evdev.InputDevice) -> list[tuple[int, evdev.AbsInfo]]:
     return [(code, device.absinfo(code)) for code in sorted(codes)]
 
 
-def list_input_devices(input_dir: str = INPUT_DIR) -> DeviceListing:
+def list_input_devices(
+    input_dir: str = INPUT_DIR,
+    open_device: Callable[[str], evdev.InputDevice] = evdev.InputDevice,
+) -> DeviceListing:
     """Every input device this user can read, and a reason when there is none."""
     listing = DeviceListing()
     if not os.path.isdir(input_dir):
@@ -635,7 +638,7 @@ def list_input_devices(input_dir: str = INPUT_DIR) -> DeviceListing:
         return listing
     for path in sorted(glob.glob(os.path.join(input_dir, "event*")), key=_event_number):
         try:
-            device = evdev.InputDevice(path)
+            device = open_device(path)
         except PermissionError:
             listing.unreadable.append(path)
             continue
