@@ -50,3 +50,12 @@ def test_a_faster_clock_needs_the_rehearsal():
 def test_loopback_addresses(host: str, loopback: bool):
     assert is_loopback(host) is loopback
     assert Settings(host=host).loopback_only is loopback
+
+
+def test_the_input_is_a_page_or_the_server():
+    assert Settings().input == "page"
+    assert Settings(input="server").input == "server"
+    with pytest.raises(ValidationError, match="input"):
+        Settings(input="bluetooth")  # type: ignore[arg-type]
+    with pytest.raises(ValidationError, match="server_dial_steps"):
+        Settings(server_dial_steps=0)

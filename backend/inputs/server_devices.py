@@ -89,6 +89,11 @@ DEFAULT_STICK_MAPPING = GamepadMapping(
     invert_dial=True,
 )
 
+#: A dial device without a saved mapping: its first absolute axis, minimum is alpha 0.
+DEFAULT_DIAL_MAPPING = DEFAULT_STICK_MAPPING.model_copy(
+    update={"gamepad_id": "default dial", "dial_axis": None, "invert_dial": False}
+)
+
 
 @dataclass(frozen=True)
 class EncoderProfile:
@@ -249,6 +254,8 @@ class AttachedDevice:
     mapping: GamepadMapping
     encoder: EncoderProfile | None = None
     path: str = ""
+    #: The clock the device stamps its events on (None: the participant's ``now_kernel``).
+    now_kernel: Callable[[], float] | None = None
 
 
 def _loop_time(now_loop: float, now_kernel: float, t_kernel: float, speed: float) -> float:
@@ -334,9 +341,8 @@ class ServerParticipant:
                 self._encoder.report(steps)
         t_kernel = device.decoder.t_kernel
         assert t_kernel is not None
-        return self._publish(
-            _loop_time(self._now_loop(), self._now_kernel(), t_kernel, self._speed)
-        )
+        now_kernel = device.now_kernel or self._now_kernel
+        return self._publish(_loop_time(self._now_loop(), now_kernel(), t_kernel, self._speed))
 
     def refresh(self) -> bool:
         """Restamp the input now (the devices are still there); True if published."""
@@ -450,10 +456,13 @@ class ServerDevices:
         self._input_dir = input_dir
         self._new: queue.SimpleQueue[tuple[AttachedDevice, evdev.InputDevice]] = queue.SimpleQueue()
         self._open: dict[str, tuple[AttachedDevice, evdev.InputDevice]] = {}  # by path
-        self._seen: set[str] = set()  # paths looked at (opened, or refused a role)
+        #: Nodes looked at (opened, or of no use), by path: their identity when looked at.
+        self._seen: dict[str, tuple[int, int]] = {}
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
-        #: What the panel and ``soalab devices`` show: replaced whole, read from any thread.
+        self._unreadable: list[str] = []
+        #: What the panel shows (replaced whole by the reader thread, read from any thread):
+        #: the devices serving, those unplugged by role, and nodes this user may not read.
         self.status: dict[str, Any] = {"devices": [], "missing": {}, "unreadable": []}
 
     def start(self) -> ServerDevices:
@@ -485,11 +494,12 @@ class ServerDevices:
 
     def scan_once(self) -> None:
         """Open each new device that can serve a free role and hand it to the reader."""
-        paths = set(glob.glob(os.path.join(self._input_dir, "event*")))
-        self._seen &= paths  # a path gone and back is a new device
-        unreadable = sorted(p for p in paths if not os.access(p, os.R_OK))
+        nodes = {p: _node_identity(p) for p in glob.glob(os.path.join(self._input_dir, "event*"))}
+        # A node gone, or made again (unplugged and plugged in between two scans), is new.
+        self._seen = {p: n for p, n in self._seen.items() if nodes.get(p) == n}
+        unreadable = sorted(p for p in nodes if not os.access(p, os.R_OK))
         taken = {d.role for d, _ in list(self._open.values())}
-        for path in sorted(paths - self._seen - set(unreadable)):
+        for path in sorted(set(nodes) - set(self._seen) - set(unreadable)):
             try:
                 device = evdev.InputDevice(path)
             except OSError:
@@ -497,23 +507,29 @@ class ServerDevices:
             role = classify(device.capabilities())
             if role is None or role in taken:  # a second stick is looked at again later
                 if role is None:
-                    self._seen.add(path)
+                    self._seen[path] = nodes[path]
                 device.close()
                 continue
-            self._seen.add(path)
+            self._seen[path] = nodes[path]
             key = device_key(device.name, device.info.vendor, device.info.product)
-            mapping = self._mapping_for(key) or DEFAULT_STICK_MAPPING
+            mapping = self._mapping_for(key) or (
+                DEFAULT_STICK_MAPPING if role == "stick" else DEFAULT_DIAL_MAPPING
+            )
             encoder = None
             if role == "dial" and ecodes.REL_DIAL in device.capabilities().get(ecodes.EV_REL, []):
                 encoder = ENCODERS.get((device.info.vendor, device.info.product), DEFAULT_ENCODER)
                 if self._dial_steps is not None:
                     encoder = EncoderProfile(self._dial_steps, encoder.modulus)
+            now_kernel = time.monotonic
             if not _set_monotonic_clock(device):
                 log.warning("server input: %s stamps events on the wall clock", key)
-            attached = AttachedDevice(key, role, decoder_for(device), mapping, encoder, path)
+                now_kernel = time.time
+            attached = AttachedDevice(
+                key, role, decoder_for(device), mapping, encoder, path, now_kernel
+            )
             taken.add(role)
             self._new.put((attached, device))
-        self.status = {**self.status, "unreadable": unreadable}
+        self._unreadable = unreadable
 
     # --- reader thread ---------------------------------------------------------------
 
@@ -561,7 +577,7 @@ class ServerDevices:
     def _update_status(self) -> None:
         p = self.participant
         devices = [{"role": a.role, "key": a.key, "path": a.path} for a, _ in self._open.values()]
-        status = {**self.status, "devices": devices, "missing": dict(p.missing)}
+        status = {"devices": devices, "missing": dict(p.missing), "unreadable": self._unreadable}
         if status != self.status:
             self.status = status
 
@@ -659,6 +675,15 @@ def list_input_devices(
         else:
             listing.problem = f"no input devices in {input_dir}: plug the stick and dial in"
     return listing
+
+
+def _node_identity(path: str) -> tuple[int, int]:
+    """A device node's (device number, inode): a node made again for a replug differs."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return (-1, -1)
+    return (st.st_rdev, st.st_ino)
 
 
 def _event_number(path: str) -> int:

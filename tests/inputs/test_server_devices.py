@@ -22,6 +22,7 @@ from backend.control.loop import ControlLoop, LoopConfig, SimulatedClock  # noqa
 from backend.inputs.axes import AxisRange  # noqa: E402
 from backend.inputs.hub import InputHub  # noqa: E402
 from backend.inputs.server_devices import (  # noqa: E402
+    DEFAULT_DIAL_MAPPING,
     DEFAULT_STICK_MAPPING,
     ENCODERS,
     SERVER_CLIENT,
@@ -228,7 +229,7 @@ def test_an_absolute_dial_device_reports_alpha_that_must_be_brought_to_the_start
         device_key("Arduino Leonardo", 0x2341, 0x8036),
         "dial",
         DeviceDecoder({ecodes.ABS_X: AxisRange(0, 1023)}, {ecodes.ABS_X: 256}, []),
-        DEFAULT_STICK_MAPPING.model_copy(update={"dial_axis": None, "invert_dial": False}),
+        DEFAULT_DIAL_MAPPING,
     )
     participant.attach(pot)
     hub.reset_dial(0.5)
@@ -359,3 +360,40 @@ def test_a_virtual_joystick_drives_through_the_reader_and_is_found_again_after_u
             assert hub.read(0.0) is None  # unplugged: no input
     finally:
         devices.stop()
+
+
+def test_devices_explains_a_machine_without_input_devices(tmp_path, capsys):
+    from backend.cli import main  # noqa: PLC0415
+
+    assert main(["devices", "--input-dir", str(tmp_path / "input")]) == 1
+    out = capsys.readouterr().out
+    assert "there is no" in out and "--device" in out
+
+
+def test_devices_explains_an_empty_list_caused_by_permissions(tmp_path):
+    from backend.inputs.server_devices import list_input_devices  # noqa: PLC0415
+
+    for name in ("event3", "event12"):
+        (tmp_path / name).touch()
+
+    def refused(path: str):
+        raise PermissionError(13, "Permission denied", path)
+
+    listing = list_input_devices(str(tmp_path), open_device=refused)
+    assert listing.devices == []
+    assert listing.unreadable == [str(tmp_path / "event3"), str(tmp_path / "event12")]
+    assert listing.problem is not None
+    assert "may not read them" in listing.problem and "udev rule" in listing.problem
+
+
+def test_a_device_on_the_wall_clock_is_mapped_by_its_own_clock(rig):
+    clocks, hub, participant = rig
+    wall = lambda: clocks.loop.now() + 1.7e9  # noqa: E731  (EVIOCSCLOCKID refused)
+    stick = AttachedDevice(
+        "old kernel stick", "stick", stick_decoder(), DEFAULT_STICK_MAPPING, now_kernel=wall
+    )
+    participant.attach(stick)
+    clocks.loop.sleep_until(1.0)
+    participant.feed("stick", frame(wall() - 0.010, (ecodes.EV_ABS, ecodes.ABS_X, 0)))
+    state = hub.read(clocks.loop.now())
+    assert state is not None and state.t_read == pytest.approx(0.990, abs=1e-5)
