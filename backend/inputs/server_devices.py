@@ -407,6 +407,10 @@ class ServerParticipant:
         return True
 
 
+def _default_mapping(role: Role) -> GamepadMapping:
+    return DEFAULT_STICK_MAPPING if role == "stick" else DEFAULT_DIAL_MAPPING
+
+
 def _set_monotonic_clock(device: evdev.InputDevice) -> bool:
     """Ask the kernel to stamp ``device``'s events on ``CLOCK_MONOTONIC``; did it agree?"""
     try:
@@ -498,7 +502,13 @@ class ServerDevices:
         # A node gone, or made again (unplugged and plugged in between two scans), is new.
         self._seen = {p: n for p, n in self._seen.items() if nodes.get(p) == n}
         unreadable = sorted(p for p in nodes if not os.access(p, os.R_OK))
-        taken = {d.role for d, _ in list(self._open.values())}
+        attached_now = [a for a, _ in list(self._open.values())]
+        for attached in attached_now:  # a mapping saved in the panel applies at once
+            mapping = self._mapping_for(attached.key) or _default_mapping(attached.role)
+            if mapping != attached.mapping:
+                attached.mapping = mapping  # one reference: the reader sees old or new
+                log.info("server input: %s uses its saved mapping now", attached.key)
+        taken = {a.role for a in attached_now}
         for path in sorted(set(nodes) - set(self._seen) - set(unreadable)):
             try:
                 device = evdev.InputDevice(path)
@@ -512,9 +522,7 @@ class ServerDevices:
                 continue
             self._seen[path] = nodes[path]
             key = device_key(device.name, device.info.vendor, device.info.product)
-            mapping = self._mapping_for(key) or (
-                DEFAULT_STICK_MAPPING if role == "stick" else DEFAULT_DIAL_MAPPING
-            )
+            mapping = self._mapping_for(key) or _default_mapping(role)
             encoder = None
             if role == "dial" and ecodes.REL_DIAL in device.capabilities().get(ecodes.EV_REL, []):
                 encoder = ENCODERS.get((device.info.vendor, device.info.product), DEFAULT_ENCODER)

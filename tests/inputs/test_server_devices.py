@@ -397,3 +397,32 @@ def test_a_device_on_the_wall_clock_is_mapped_by_its_own_clock(rig):
     participant.feed("stick", frame(wall() - 0.010, (ecodes.EV_ABS, ecodes.ABS_X, 0)))
     state = hub.read(clocks.loop.now())
     assert state is not None and state.t_read == pytest.approx(0.990, abs=1e-5)
+
+
+def test_a_mapping_saved_for_a_server_device_applies_at_the_next_rescan(tmp_path):
+    from backend.inputs.mappings import GamepadMappings  # noqa: PLC0415
+    from backend.inputs.server_devices import EVDEV_OS  # noqa: PLC0415
+
+    clocks = Clocks()
+    hub = InputHub(clocks.loop.now)
+    mappings = GamepadMappings(tmp_path / "gamepad_mappings.json")
+    devices = ServerDevices(
+        hub,
+        clocks.loop.now,
+        mapping_for=lambda key: mappings.get(key, EVDEV_OS),
+        input_dir=str(tmp_path),
+    )
+    participant = devices.participant
+    participant._now_kernel = clocks.kernel
+    stick = attach_stick(participant)
+    devices._open["/dev/input/event7"] = (stick, None)  # as the reader holds it
+    participant.feed("stick", frame(clocks.kernel(), (ecodes.EV_ABS, ecodes.ABS_RZ, 255)))
+    assert hub.read(0.0).twist == 1.0
+    swapped = DEFAULT_STICK_MAPPING.model_copy(
+        update={"gamepad_id": stick.key, "twist_axis": ecodes.ABS_X, "invert_twist": True}
+    )
+    mappings.save(swapped)
+    devices.scan_once()
+    participant.refresh()
+    assert hub.read(0.0).twist == 0.0  # the twist is x now (at rest), ABS_RZ no longer counts
+    assert GamepadMappings(tmp_path / "gamepad_mappings.json").get(stick.key, EVDEV_OS) == swapped
