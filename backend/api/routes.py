@@ -232,6 +232,22 @@ def gamepad_mappings(rt: RuntimeDep) -> list[GamepadMapping]:
     return rt.mappings.all()
 
 
+@router.get("/server-devices")
+def server_devices(rt: RuntimeDep) -> list[dict[str, Any]]:
+    """The stick and dial the service reads itself: axes by `ABS_*` code, buttons, live values.
+
+    409 unless the service runs with `--input server`. A device's mapping is
+    saved with `PUT /gamepad-mappings` (`gamepad_id` its `key`, `os`
+    `linux-evdev`) and applies within a second.
+    """
+    if rt.server_devices is None:
+        raise HTTPException(
+            status.HTTP_409_CONFLICT,
+            "the service reads a page's input: start it with --input server",
+        )
+    return rt.server_devices.live()
+
+
 @router.put("/gamepad-mappings")
 def save_gamepad_mapping(body: GamepadMapping, rt: RuntimeDep) -> GamepadMapping:
     """Save the mapping of one joystick (by `gamepad.id` and OS)."""

@@ -576,6 +576,40 @@ class ServerDevices:
                 participant.refresh_if_idle(REFRESH_S)
             self._update_status()
 
+    def live(self) -> list[dict[str, Any]]:
+        """The devices serving now: role, key, mapping, axes and buttons with live values.
+
+        Safe from any thread: it reads the reader's newest values, which it
+        replaces and never leaves half-written.
+        """
+        out = []
+        for attached, _ in list(self._open.values()):
+            d = attached.decoder
+            out.append(
+                {
+                    "role": attached.role,
+                    "key": attached.key,
+                    "path": attached.path,
+                    "mapping": attached.mapping.model_dump(),
+                    "axes": [
+                        {
+                            "code": code,
+                            "name": _name(ecodes.ABS, code),
+                            "value": d.values.get(code),
+                            "min": r.minimum,
+                            "max": r.maximum,
+                            "flat": r.flat,
+                        }
+                        for code, r in sorted(d.ranges.items())
+                    ],
+                    "buttons": [
+                        {"index": i, "name": _name(ecodes.BTN, c), "pressed": c in d.pressed}
+                        for i, c in enumerate(list(d.buttons))
+                    ],
+                }
+            )
+        return out
+
     def _lose(self, attached: AttachedDevice, device: evdev.InputDevice, reason: str) -> None:
         self._open.pop(attached.path, None)
         with contextlib.suppress(OSError):
@@ -637,9 +671,18 @@ def describe(device: evdev.InputDevice) -> dict[str, Any]:
     }
 
 
+#: Names that mark where a range of buttons begins, not what a button is.
+_RANGE_NAMES = frozenset(
+    ("BTN_MISC", "BTN_MOUSE", "BTN_JOYSTICK", "BTN_GAMEPAD", "BTN_DIGI", "BTN_WHEEL")
+)
+
+
 def _name(table: dict[int, Any], code: int) -> str:
+    """A code's name (``BTN_TRIGGER``, not its range's ``BTN_JOYSTICK``)."""
     name = table.get(code, str(code))
-    return str(name if isinstance(name, str) else name[0])
+    if isinstance(name, str):
+        return name
+    return str(next((n for n in name if n not in _RANGE_NAMES), name[0]))
 
 
 def _abs_infos(device: evdev.InputDevice) -> list[tuple[int, evdev.AbsInfo]]:

@@ -170,6 +170,13 @@ def test_gamepad_mappings_round_trip_and_validate(client: TestClient):
     assert bad.status_code == 422
 
 
+def test_server_devices_are_refused_while_a_page_gives_the_input(client: TestClient):
+    res = client.get("/api/server-devices")
+    assert res.status_code == 409
+    assert "--input server" in res.json()["detail"]
+    assert state(client)["input"] == "page"
+
+
 def test_export_download_is_a_zip_of_csv_and_codebook(client: TestClient):
     res = client.get("/api/export")
     assert res.status_code == 200

@@ -111,6 +111,11 @@ def test_the_stick_drives_stops_when_unplugged_and_drives_again_when_back(client
     stick.push((ecodes.EV_ABS, ecodes.ABS_Y, 0))  # fully forward, then held there
     assert wait_until(lambda: live()["p_tcp"][0] > x0 + 0.02, 3.0)
     assert live()["stale_input"] is False  # held still, the reader restamps the input
+    (listed,) = client.get("/api/server-devices").json()
+    assert listed["key"] == STICK_KEY and listed["role"] == "stick"
+    y_axis = next(a for a in listed["axes"] if a["name"] == "ABS_Y")
+    assert (y_axis["value"], y_axis["min"], y_axis["max"]) == (0, 0, 1023)
+    assert listed["buttons"] == [{"index": 0, "name": "BTN_TRIGGER", "pressed": False}]
     stick.unplug()
     assert wait_until(lambda: live()["stale_input"], 1.0)
     state = live()

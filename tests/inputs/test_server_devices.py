@@ -426,3 +426,12 @@ def test_a_mapping_saved_for_a_server_device_applies_at_the_next_rescan(tmp_path
     participant.refresh()
     assert hub.read(0.0).twist == 0.0  # the twist is x now (at rest), ABS_RZ no longer counts
     assert GamepadMappings(tmp_path / "gamepad_mappings.json").get(stick.key, EVDEV_OS) == swapped
+
+
+def test_buttons_are_named_for_what_they_are_not_their_range():
+    from backend.inputs.server_devices import _name  # noqa: PLC0415
+
+    assert _name(ecodes.BTN, ecodes.BTN_TRIGGER) == "BTN_TRIGGER"
+    assert _name(ecodes.BTN, ecodes.BTN_SOUTH) == "BTN_A"
+    assert _name(ecodes.BTN, ecodes.BTN_0) == "BTN_0"
+    assert _name(ecodes.ABS, ecodes.ABS_THROTTLE) == "ABS_THROTTLE"
