@@ -204,6 +204,58 @@
     setTimeout(liveMapping, 100);
   }
 
+  // --- server devices (`--input server`): axes by ABS code, buttons by place ---------------------
+  const SD_FIELDS = ["x_axis", "y_axis", "twist_axis", "dial_axis", "grasp_button"];
+  const SD_INVERT = ["invert_x", "invert_y", "invert_twist", "invert_dial"];
+  let sdShown = null;  // the key of the device whose mapping the form shows
+  let sdDevice = null;
+
+  function showServerMapping(dev) {
+    for (const f of SD_FIELDS) {
+      const sel = $("sd-" + f);
+      sel.innerHTML = "";
+      if (f === "dial_axis") sel.add(new Option("none", ""));
+      const items = f === "grasp_button"
+        ? dev.buttons.map((b) => [b.index, `${b.index} ${b.name}`])
+        : dev.axes.map((a) => [a.code, `${a.code} ${a.name}`]);
+      for (const [value, label] of items) sel.add(new Option(label, String(value)));
+      const v = dev.mapping[f];
+      sel.value = v === null || v === undefined ? "" : String(v);
+    }
+    for (const f of SD_INVERT) $("sd-" + f).checked = !!dev.mapping[f];
+  }
+
+  async function pollServerDevices() {
+    let devices;
+    try {
+      devices = await api("GET", "/api/server-devices");
+    } catch (err) {
+      if (err.status === 409) { $("server-devices").hidden = true; return; }  // a page's input
+      setTimeout(pollServerDevices, 2000);
+      return;
+    }
+    $("server-devices").hidden = false;
+    sdDevice = devices.find((d) => d.role === "stick") || null;
+    $("sd-name").textContent = devices.length
+      ? devices.map((d) => `${d.role}: ${d.key}`).join(" · ")
+      : "No stick found: plug it in (see `soalab devices`).";
+    if (sdDevice && sdDevice.key !== sdShown) { sdShown = sdDevice.key; showServerMapping(sdDevice); }
+    $("sd-raw").textContent = sdDevice
+      ? sdDevice.axes.map((a) => `${a.name} ${a.value}`).join(", ") + " · held: " +
+        (sdDevice.buttons.filter((b) => b.pressed).map((b) => b.name).join(", ") || "none")
+      : "";
+    setTimeout(pollServerDevices, 250);
+  }
+
+  $("sd-save").addEventListener("click", () => guarded(async () => {
+    if (!sdDevice) throw new Error("no server stick to map: plug it in first");
+    const m = { ...sdDevice.mapping, gamepad_id: sdDevice.key, os: "linux-evdev" };
+    for (const f of SD_FIELDS) { const v = $("sd-" + f).value; m[f] = v === "" ? null : Number(v); }
+    for (const f of SD_INVERT) m[f] = $("sd-" + f).checked;
+    const saved = await api("PUT", "/api/gamepad-mappings", m);
+    say("server mapping saved for " + saved.gamepad_id + " (applies within a second)", true);
+  }));
+
   // --- start ----------------------------------------------------------------------------------
   window.SoaApi.ready.then(() => guarded(async () => {
     const [health, taskList, mappings] = await Promise.all([
@@ -222,6 +274,7 @@
     $("participant-link").href = `http://${host}:${health.viser_port}/`;
     driver.start();
     liveMapping();
+    pollServerDevices();
     refreshTrials();
     // A finished trial's metrics are stored a moment after it ends: keep the list fresh.
     setInterval(() => refreshTrials().catch(() => {}), 2000);

@@ -372,8 +372,9 @@ class ServerParticipant:
         if dial is not None and self._encoder is None:
             code = dial.mapping.dial_axis
             if code is None or code not in dial.decoder.ranges:
-                code = min(dial.decoder.ranges)
-            absolute = dial.decoder.unit(code, dial.mapping.invert_dial)
+                code = min(dial.decoder.ranges, default=None)  # its first axis
+            if code is not None:
+                absolute = dial.decoder.unit(code, dial.mapping.invert_dial)
         elif dial is None and m.dial_axis is not None:
             absolute = d.unit(m.dial_axis, m.invert_dial)
         if absolute is not None:
@@ -482,6 +483,7 @@ class ServerDevices:
         self._stop.set()
         for thread in self._threads:
             thread.join(timeout_s)
+        self.participant.hub.disconnect(SERVER_CLIENT)
         for _, device in self._open.values():
             with contextlib.suppress(OSError):
                 device.close()

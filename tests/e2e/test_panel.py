@@ -203,3 +203,67 @@ def test_every_dial_trial_starts_its_dial_at_half(browser: Browser, server: Serv
     expect(page.get_by_test_id("state")).to_have_text("idle", timeout=10_000)
     assert not errors, errors
     page.context.close()
+
+
+#: One stick as `GET /api/server-devices` lists it with `--input server` (that endpoint's
+#: own test, with the service's reader thread behind it: tests/api/test_server_input.py).
+SERVER_STICK = {
+    "role": "stick",
+    "key": "Logitech Extreme 3D (Vendor: 046d Product: c215)",
+    "path": "/dev/input/event7",
+    "mapping": {
+        "gamepad_id": "default",
+        "os": "linux-evdev",
+        "x_axis": 0,
+        "y_axis": 1,
+        "twist_axis": 5,
+        "dial_axis": 6,
+        "grasp_button": 0,
+        "invert_x": False,
+        "invert_y": True,
+        "invert_twist": False,
+        "invert_dial": True,
+        "dial_kind": "absolute",
+    },
+    "axes": [
+        {"code": c, "name": n, "value": v, "min": 0, "max": m, "flat": 0}
+        for c, n, v, m in [
+            (0, "ABS_X", 512, 1023),
+            (1, "ABS_Y", 0, 1023),
+            (5, "ABS_RZ", 128, 255),
+            (6, "ABS_THROTTLE", 255, 255),
+        ]
+    ],
+    "buttons": [
+        {"index": 0, "name": "BTN_TRIGGER", "pressed": True},
+        {"index": 1, "name": "BTN_THUMB", "pressed": False},
+    ],
+}
+
+
+def test_the_panel_maps_a_server_stick_and_hides_it_for_a_page(browser: Browser, server: Server):
+    page, errors = open_panel(browser, server, pad=False)
+    page.wait_for_timeout(500)  # the first poll was answered: this service reads a page
+    expect(page.get_by_test_id("server-devices")).to_be_hidden()
+    page.context.close()
+
+    context = browser.new_context(viewport={"width": 1100, "height": 700})
+    page = context.new_page()
+    page.route("**/api/server-devices", lambda route: route.fulfill(json=[SERVER_STICK]))
+    page.on("pageerror", lambda exc: errors.append(str(exc)))
+    page.goto(server.base_url + "/")
+    expect(page.get_by_test_id("server-devices")).to_be_visible(timeout=20_000)
+    expect(page.get_by_test_id("sd-name")).to_contain_text("stick: Logitech Extreme 3D")
+    expect(page.get_by_test_id("sd-raw")).to_contain_text("ABS_Y 0")
+    expect(page.get_by_test_id("sd-raw")).to_contain_text("held: BTN_TRIGGER")
+    expect(page.get_by_test_id("sd-twist_axis")).to_have_value("5")
+    page.get_by_test_id("sd-twist_axis").select_option("0")  # say the twist were ABS_X
+    page.get_by_test_id("sd-save").click()
+    expect(page.get_by_test_id("message")).to_contain_text("server mapping saved")
+    with server.api() as api:
+        saved = api.get("/api/gamepad-mappings").json()
+    (mine,) = [m for m in saved if m["os"] == "linux-evdev"]
+    assert mine["gamepad_id"] == SERVER_STICK["key"]
+    assert (mine["twist_axis"], mine["y_axis"], mine["invert_y"]) == (0, 1, True)
+    assert not errors, errors
+    context.close()
