@@ -9,12 +9,13 @@ trial is closed as interrupted, the arm stopped, buffers flushed.
 from __future__ import annotations
 
 import logging
+import threading
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from backend.config import Settings
+from backend.config import InputName, Settings
 from backend.control.loop import LoopConfig, RealTimeClock
-from backend.control.service import ControlService
+from backend.control.service import ControlService, ServiceError
 from backend.inputs.mappings import GamepadMappings
 from backend.robots.base import Robot
 from backend.robots.twin import TwinRobot
@@ -27,6 +28,10 @@ if TYPE_CHECKING:
     from backend.inputs.server_devices import ServerDevices
 
 log = logging.getLogger(__name__)
+
+#: The hub client the server devices drive as (``server_devices.SERVER_CLIENT``, which
+#: cannot be imported here without python-evdev).
+SERVER_INPUT_CLIENT = "server devices"
 
 
 class ServerInputUnavailableError(ValueError):
@@ -107,6 +112,9 @@ class Runtime:
             rehearsal=settings.rehearsal,
             cpu_wakeup_latency_us=settings.cpu_wakeup_latency_us,
         )
+        #: Where the participant's input is read now (the panel may switch it).
+        self.input: InputName = settings.input
+        self._input_lock = threading.Lock()
         self.server_devices: ServerDevices | None = (
             make_server_devices(settings, self.service, self.mappings)
             if settings.input == "server"
@@ -173,12 +181,37 @@ class Runtime:
     def state(self) -> dict[str, Any]:
         """The live state for the panel."""
         out = self.service.snapshot()
-        out["input"] = self.settings.input
+        out["input"] = self.input
         if self.server_devices is not None:
             out["server_devices"] = self.server_devices.status
         if self.view is not None:
             out["view"] = self.view.stats()
         return out
+
+    def set_input(self, name: InputName) -> None:
+        """Read the participant's input from ``name`` from now on (the panel's choice).
+
+        ``"server"`` starts the server devices, which take the driving lease
+        (the experimenter chose them); ``"page"`` stops them and frees it.
+        Refused (``ServiceError``) while a trial is armed or running, and
+        (``ServerInputUnavailableError``) where python-evdev cannot run;
+        either way nothing changes.
+        """
+        with self._input_lock:
+            if name == self.input:
+                return
+            if self.service.current_trial_id is not None or self.service.armed_spec is not None:
+                raise ServiceError("stop the trial first: the input changes between trials")
+            if name == "server":
+                devices = make_server_devices(self.settings, self.service, self.mappings)
+                self.service.hub.claim(SERVER_INPUT_CLIENT, force=True)
+                self.server_devices = devices.start()
+            else:
+                running, self.server_devices = self.server_devices, None
+                if running is not None:
+                    running.stop()
+            self.input = name
+            log.info("the participant's input is read from %s now", name)
 
     def export(self, out_dir: Path) -> dict[str, int]:
         """Write every table as CSV with its codebook into ``out_dir``; row counts per file."""

@@ -101,6 +101,7 @@
     $("l-grasp").textContent = (s.grasp_phase || "–") +
       (s.goal_distance_m === undefined ? "" : ` · ${fmt(s.goal_distance_m * 100, 1)} cm to goal`);
     $("l-driver").textContent = (s.driver || "nobody") + serverDevicesText(s.server_devices);
+    if (s.input && document.activeElement !== $("input-choice")) $("input-choice").value = s.input;
     const trialId = s.trial ? s.trial.id : null;
     if (trialId !== lastTrialId) { lastTrialId = trialId; refreshTrials(); }
   }
@@ -230,8 +231,9 @@
     try {
       devices = await api("GET", "/api/server-devices");
     } catch (err) {
-      if (err.status === 409) { $("server-devices").hidden = true; return; }  // a page's input
-      setTimeout(pollServerDevices, 2000);
+      // 409: a page gives the input (it may be switched to the server's devices later).
+      if (err.status === 409) $("server-devices").hidden = true;
+      setTimeout(pollServerDevices, 1000);
       return;
     }
     $("server-devices").hidden = false;
@@ -246,6 +248,18 @@
       : "";
     setTimeout(pollServerDevices, 250);
   }
+
+  $("input-choice").addEventListener("change", () => guarded(async () => {
+    const choice = $("input-choice").value;
+    try {
+      await api("PUT", "/api/input", { input: choice });
+    } catch (err) {
+      $("input-choice").value = choice === "server" ? "page" : "server";
+      throw err;
+    }
+    if (choice === "page") driver.claim(true);  // the server's devices left the lease free
+    say(choice === "server" ? "the server's devices drive now" : "this page drives now", true);
+  }));
 
   $("sd-save").addEventListener("click", () => guarded(async () => {
     if (!sdDevice) throw new Error("no server stick to map: plug it in first");

@@ -17,6 +17,7 @@ from backend.api.access import COOKIE_NAME, is_experimenter, policy_of, require_
 from backend.api.schemas import (
     GamepadMapping,
     Health,
+    InputChoice,
     Login,
     SceneReset,
     TrialCreate,
@@ -25,7 +26,7 @@ from backend.api.schemas import (
 )
 from backend.control.realtime import normal_priority
 from backend.control.service import ServiceError, TrialSpec
-from backend.runtime import Runtime
+from backend.runtime import Runtime, ServerInputUnavailableError
 from sim.tasks import EXPERIMENTAL_TASKS, TASK_NAMES, TRAINING_TASKS, goal_names
 
 
@@ -230,6 +231,16 @@ def export(rt: RuntimeDep) -> FileResponse:
 def gamepad_mappings(rt: RuntimeDep) -> list[GamepadMapping]:
     """Every saved joystick mapping."""
     return rt.mappings.all()
+
+
+@router.put("/input")
+def choose_input(body: InputChoice, rt: RuntimeDep) -> dict[str, str]:
+    """Read the participant's input from a page or from the server's devices (between trials)."""
+    try:
+        rt.set_input(body.input)
+    except (ServiceError, ServerInputUnavailableError) as exc:
+        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
+    return {"input": rt.input}
 
 
 @router.get("/server-devices")

@@ -87,6 +87,12 @@ class GamepadMapping(Strict):
     dial_kind: Literal["absolute", "relative"] = "absolute"
 
 
+class InputChoice(Strict):
+    """Where the participant's stick and dial are read: a page, or the service's computer."""
+
+    input: Literal["page", "server"]
+
+
 class Login(Strict):
     """The experimenter's secret."""
 

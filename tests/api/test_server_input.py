@@ -129,3 +129,30 @@ def test_the_stick_drives_stops_when_unplugged_and_drives_again_when_back(client
     assert wait_until(lambda: live()["p_tcp"][0] > x1 + 0.02, 3.0)
     assert live()["server_devices"]["missing"] == {}
     client.post("/api/trials/current/stop")
+
+
+def test_the_panel_switches_the_input_between_trials_only(client):
+    start_trial(client, alpha_mode="fixed", alpha=0.0)
+    res = client.put("/api/input", json={"input": "page"})
+    assert res.status_code == 409 and "stop the trial first" in res.json()["detail"]
+    assert client.get("/api/state").json()["input"] == "server"  # nothing changed
+    client.post("/api/trials/current/stop")
+    assert client.put("/api/input", json={"input": "bluetooth"}).status_code == 422
+
+    assert client.put("/api/input", json={"input": "page"}).json() == {"input": "page"}
+    state = client.get("/api/state").json()
+    assert state["input"] == "page" and "server_devices" not in state
+    assert state["driver"] != SERVER_CLIENT  # the devices gave the lease back
+    assert client.get("/api/server-devices").status_code == 409
+    with client.websocket_connect("ws://127.0.0.1/ws/input?name=page") as ws:
+        assert receive(ws, "lease")["driver"] is True  # a page may drive now
+        assert client.put("/api/input", json={"input": "server"}).status_code == 200
+        assert wait_until(lambda: receive(ws, "lease")["holder"] == SERVER_CLIENT, 5.0)
+    state = client.get("/api/state").json()
+    assert state["input"] == "server" and state["driver"] == SERVER_CLIENT
+
+
+def test_the_runtime_names_the_server_devices_client_as_they_do():
+    from backend.runtime import SERVER_INPUT_CLIENT  # noqa: PLC0415
+
+    assert SERVER_INPUT_CLIENT == SERVER_CLIENT
