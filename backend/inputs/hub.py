@@ -4,8 +4,10 @@ Any number of pages may connect; one at a time drives (holds the lease), the
 others watch. The first page to connect gets the lease; when the driver
 leaves, the lease is free for the next page that asks. The experimenter can
 take the lease over at any time (``claim(..., force=True)``). Every input is
-validated and stamped with the loop clock's time of receipt; an input from a
-page that does not hold the lease is refused and changes nothing.
+validated and stamped with the loop clock's time of receipt (or, from the
+server's own devices, the client ``"server devices"``, with the kernel's
+event time); an input from a client that does not hold the lease is refused
+and changes nothing.
 
 The dial. A page says what kind of dial it reads (``dial``): ``"relative"``
 (the keyboard's [ and ], an encoder: the page keeps alpha and steps it) or
