@@ -56,6 +56,8 @@ REFUSED_ONLY: list[tuple[str, str, dict[str, Any] | None]] = [
     ("GET", "/api/sessions/1", None),
     ("POST", "/api/sessions/1/actions", {"action": "continue"}),
     ("POST", "/api/sessions/1/tablet", None),
+    ("GET", "/api/server-devices", None),
+    ("PUT", "/api/input", {"input": "server"}),
 ]
 
 

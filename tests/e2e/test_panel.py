@@ -244,10 +244,16 @@ SERVER_STICK = {
 
 
 def test_the_panel_maps_a_server_stick_and_hides_it_for_a_page(browser: Browser, server: Server):
-    page, errors = open_panel(browser, server, pad=False)
+    # Mapping needs no lease: these pages may watch while another drives.
+    errors: list[str] = []
+    context = browser.new_context(viewport={"width": 1100, "height": 700})
+    page = context.new_page()
+    page.on("pageerror", lambda exc: errors.append(str(exc)))
+    page.goto(server.base_url + "/")
+    expect(page.get_by_test_id("state")).to_have_text("idle", timeout=20_000)
     page.wait_for_timeout(500)  # the first poll was answered: this service reads a page
     expect(page.get_by_test_id("server-devices")).to_be_hidden()
-    page.context.close()
+    context.close()
 
     context = browser.new_context(viewport={"width": 1100, "height": 700})
     page = context.new_page()

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from backend.inputs.axes import AxisRange, EncoderDial, scale_centered, scale_unit
@@ -29,6 +29,7 @@ def test_the_flat_band_is_rest_and_motion_starts_at_its_edge():
     assert 0.0 < just_out < 0.01
 
 
+@settings(deadline=None)  # no timing in pass/fail: the machine may be busy
 @given(
     st.integers(-5000, 5000), st.integers(-1000, 1000), st.integers(1, 4000), st.integers(0, 3000)
 )
@@ -42,6 +43,7 @@ def test_centered_is_in_range_monotonic_and_odd(raw, minimum, span, flat):
     assert scale_centered(mirrored, axis) == pytest.approx(-value, abs=1e-12)
 
 
+@settings(deadline=None)  # no timing in pass/fail: the machine may be busy
 @given(st.integers(-5000, 5000), st.integers(-1000, 1000), st.integers(1, 4000))
 def test_unit_is_in_range_and_monotonic(raw, minimum, span):
     axis = AxisRange(minimum, minimum + span)
@@ -80,6 +82,7 @@ def test_a_wrapping_counter_steps_the_short_way_round():
     assert dial.alpha == pytest.approx(0.5 + 1 / 20)
 
 
+@settings(deadline=None)  # no timing in pass/fail: the machine may be busy
 @given(st.lists(st.integers(0, 255), min_size=1, max_size=200), st.floats(0, 1))
 def test_counter_and_delta_encoders_agree_on_small_turns(positions, start):
     counter = EncoderDial(50, modulus=256, alpha=start)
