@@ -250,8 +250,8 @@ def test_the_panel_maps_a_server_stick_and_hides_it_for_a_page(browser: Browser,
     page = context.new_page()
     page.on("pageerror", lambda exc: errors.append(str(exc)))
     page.goto(server.base_url + "/")
-    expect(page.get_by_test_id("state")).to_have_text("idle", timeout=20_000)
-    page.wait_for_timeout(500)  # the first poll was answered: this service reads a page
+    expect(page.get_by_test_id("input-status")).to_contain_text("connected", timeout=20_000)
+    page.wait_for_timeout(1500)  # the first poll was answered: this service reads a page
     expect(page.get_by_test_id("server-devices")).to_be_hidden()
     context.close()
 
