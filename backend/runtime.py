@@ -9,13 +9,14 @@ trial is closed as interrupted, the arm stopped, buffers flushed.
 from __future__ import annotations
 
 import logging
+import threading
 from collections.abc import Collection
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from backend.config import Settings
+from backend.config import InputName, Settings
 from backend.control.loop import LoopConfig, RealTimeClock
-from backend.control.service import ControlService
+from backend.control.service import ControlService, ServiceError
 from backend.inputs.mappings import GamepadMappings
 from backend.robots.base import Robot
 from backend.robots.twin import TwinRobot
@@ -24,7 +25,49 @@ from backend.study.service import StudyService
 from backend.study.store import StudyStore
 from backend.view.service import ViewService
 
+if TYPE_CHECKING:
+    from backend.inputs.server_devices import ServerDevices
+
 log = logging.getLogger(__name__)
+
+#: The hub client the server devices drive as (``server_devices.SERVER_CLIENT``, which
+#: cannot be imported here without python-evdev).
+SERVER_INPUT_CLIENT = "server devices"
+
+
+class ServerInputUnavailableError(ValueError):
+    """``--input server`` was asked for where python-evdev cannot run."""
+
+
+def check_server_input() -> None:
+    """Raise ``ServerInputUnavailableError`` unless python-evdev can be imported here."""
+    try:
+        import backend.inputs.server_devices  # noqa: F401, PLC0415
+    except ImportError as exc:
+        raise ServerInputUnavailableError(
+            f"--input server reads the stick and dial with python-evdev, which runs on Linux "
+            f"only and cannot be imported here ({exc}); use --input page (a browser tab)"
+        ) from exc
+
+
+def make_server_devices(
+    settings: Settings, service: ControlService, mappings: GamepadMappings
+) -> ServerDevices:
+    """The server's input devices feeding ``service``'s hub (not started yet).
+
+    python-evdev is imported here only, so that a service reading a page's
+    input starts on a machine without it (macOS, Windows).
+    """
+    check_server_input()
+    from backend.inputs.server_devices import EVDEV_OS, ServerDevices  # noqa: PLC0415
+
+    return ServerDevices(
+        service.hub,
+        service.clock.now,
+        mapping_for=lambda key: mappings.get(key, EVDEV_OS),
+        speed=settings.rehearsal_speed,
+        dial_steps=settings.server_dial_steps,
+    )
 
 
 def make_robot(settings: Settings) -> Robot:
@@ -55,6 +98,8 @@ class Runtime:
 
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
+        if settings.input == "server":
+            check_server_input()  # before anything opens: a clear error, nothing to undo
         settings.data_dir.mkdir(parents=True, exist_ok=True)
         self.store = DatabaseTrialStore.open(
             settings.resolved_database_url, commit_interval_s=settings.commit_interval_s
@@ -79,6 +124,14 @@ class Runtime:
             rehearsal=settings.rehearsal,
             cpu_wakeup_latency_us=settings.cpu_wakeup_latency_us,
         )
+        #: Where the participant's input is read now (the panel may switch it).
+        self.input: InputName = settings.input
+        self._input_lock = threading.Lock()
+        self.server_devices: ServerDevices | None = (
+            make_server_devices(settings, self.service, self.mappings)
+            if settings.input == "server"
+            else None
+        )
         self.study = StudyService(StudyStore(self.store.engine), self.service)
         cut = self.study.recover()
         if cut:
@@ -90,6 +143,8 @@ class Runtime:
     def start(self) -> Runtime:
         """Start the control loop and the 3D views."""
         self.service.start()
+        if self.server_devices is not None:
+            self.server_devices.start()
         try:
             self.view = ViewService.start(
                 self.service,
@@ -99,6 +154,8 @@ class Runtime:
                 alpha_blind=lambda: self.service.blind,
             )
         except BaseException:
+            if self.server_devices is not None:
+                self.server_devices.stop()
             self.service.shutdown()
             self.store.close()
             raise
@@ -118,6 +175,8 @@ class Runtime:
     def stop(self) -> None:
         """Close the running trial as interrupted, stop the arm, flush and close storage."""
         try:
+            if self.server_devices is not None:
+                self.server_devices.stop()
             if self.view is not None:
                 self.view.stop()
         finally:
@@ -134,9 +193,37 @@ class Runtime:
     def state(self) -> dict[str, Any]:
         """The live state for the panel."""
         out = self.service.snapshot()
+        out["input"] = self.input
+        if self.server_devices is not None:
+            out["server_devices"] = self.server_devices.status
         if self.view is not None:
             out["view"] = self.view.stats()
         return out
+
+    def set_input(self, name: InputName) -> None:
+        """Read the participant's input from ``name`` from now on (the panel's choice).
+
+        ``"server"`` starts the server devices, which take the driving lease
+        (the experimenter chose them); ``"page"`` stops them and frees it.
+        Refused (``ServiceError``) while a trial is armed or running, and
+        (``ServerInputUnavailableError``) where python-evdev cannot run;
+        either way nothing changes.
+        """
+        with self._input_lock:
+            if name == self.input:
+                return
+            if self.service.current_trial_id is not None or self.service.armed_spec is not None:
+                raise ServiceError("stop the trial first: the input changes between trials")
+            if name == "server":
+                devices = make_server_devices(self.settings, self.service, self.mappings)
+                self.service.hub.claim(SERVER_INPUT_CLIENT, force=True)
+                self.server_devices = devices.start()
+            else:
+                running, self.server_devices = self.server_devices, None
+                if running is not None:
+                    running.stop()
+            self.input = name
+            log.info("the participant's input is read from %s now", name)
 
     def analyze(self, out_dir: Path) -> dict[str, Any]:
         """The paper's analyses of the database (``backend.analysis``) into ``out_dir``.

@@ -130,9 +130,19 @@
       (s.goal_distance_m === undefined ? "" : ` · ${fmt(s.goal_distance_m * 100, 1)} cm to goal`) +
       (s.grasp_refused ? ` · grasp refused: ${s.grasp_refused}` : "");
     $("l-grasp").classList.toggle("refused", Boolean(s.grasp_refused));
-    $("l-driver").textContent = s.driver || "nobody";
+    $("l-driver").textContent = (s.driver || "nobody") + serverDevicesText(s.server_devices);
+    if (s.input && document.activeElement !== $("input-choice")) $("input-choice").value = s.input;
     const trialId = s.trial ? s.trial.id : null;
     if (trialId !== lastTrialId) { lastTrialId = trialId; refreshTrials(); }
+  }
+
+  // The stick and dial read by the service itself (`--input server`): what serves, what is gone.
+  function serverDevicesText(sd) {
+    if (!sd) return "";
+    const parts = sd.devices.map((d) => `${d.role}: ${d.key}`);
+    for (const [role, key] of Object.entries(sd.missing)) parts.push(`${role} UNPLUGGED: ${key}`);
+    if (!parts.length) parts.push("no stick found: plug it in (see `soalab devices`)");
+    return ` · ${parts.join(" · ")}`;
   }
 
   // --- trials -----------------------------------------------------------------------------
@@ -225,6 +235,71 @@
     setTimeout(liveMapping, 100);
   }
 
+  // --- server devices (`--input server`): axes by ABS code, buttons by place ---------------------
+  const SD_FIELDS = ["x_axis", "y_axis", "twist_axis", "dial_axis", "grasp_button"];
+  const SD_INVERT = ["invert_x", "invert_y", "invert_twist", "invert_dial"];
+  let sdShown = null;  // the key of the device whose mapping the form shows
+  let sdDevice = null;
+
+  function showServerMapping(dev) {
+    for (const f of SD_FIELDS) {
+      const sel = $("sd-" + f);
+      sel.innerHTML = "";
+      if (f === "dial_axis") sel.add(new Option("none", ""));
+      const items = f === "grasp_button"
+        ? dev.buttons.map((b) => [b.index, `${b.index} ${b.name}`])
+        : dev.axes.map((a) => [a.code, `${a.code} ${a.name}`]);
+      for (const [value, label] of items) sel.add(new Option(label, String(value)));
+      const v = dev.mapping[f];
+      sel.value = v === null || v === undefined ? "" : String(v);
+    }
+    for (const f of SD_INVERT) $("sd-" + f).checked = !!dev.mapping[f];
+  }
+
+  async function pollServerDevices() {
+    let devices;
+    try {
+      devices = await api("GET", "/api/server-devices");
+    } catch (err) {
+      // 409: a page gives the input (it may be switched to the server's devices later).
+      if (err.status === 409) $("server-devices").hidden = true;
+      setTimeout(pollServerDevices, 1000);
+      return;
+    }
+    $("server-devices").hidden = false;
+    sdDevice = devices.find((d) => d.role === "stick") || null;
+    $("sd-name").textContent = devices.length
+      ? devices.map((d) => `${d.role}: ${d.key}`).join(" · ")
+      : "No stick found: plug it in (see `soalab devices`).";
+    if (sdDevice && sdDevice.key !== sdShown) { sdShown = sdDevice.key; showServerMapping(sdDevice); }
+    $("sd-raw").textContent = sdDevice
+      ? sdDevice.axes.map((a) => `${a.name} ${a.value}`).join(", ") + " · held: " +
+        (sdDevice.buttons.filter((b) => b.pressed).map((b) => b.name).join(", ") || "none")
+      : "";
+    setTimeout(pollServerDevices, 250);
+  }
+
+  $("input-choice").addEventListener("change", () => guarded(async () => {
+    const choice = $("input-choice").value;
+    try {
+      await api("PUT", "/api/input", { input: choice });
+    } catch (err) {
+      $("input-choice").value = choice === "server" ? "page" : "server";
+      throw err;
+    }
+    if (choice === "page") driver.claim(true);  // the server's devices left the lease free
+    say(choice === "server" ? "the server's devices drive now" : "this page drives now", true);
+  }));
+
+  $("sd-save").addEventListener("click", () => guarded(async () => {
+    if (!sdDevice) throw new Error("no server stick to map: plug it in first");
+    const m = { ...sdDevice.mapping, gamepad_id: sdDevice.key, os: "linux-evdev" };
+    for (const f of SD_FIELDS) { const v = $("sd-" + f).value; m[f] = v === "" ? null : Number(v); }
+    for (const f of SD_INVERT) m[f] = $("sd-" + f).checked;
+    const saved = await api("PUT", "/api/gamepad-mappings", m);
+    say("server mapping saved for " + saved.gamepad_id + " (applies within a second)", true);
+  }));
+
   // --- start ----------------------------------------------------------------------------------
   window.SoaApi.ready.then(() => guarded(async () => {
     const [health, taskList, mappings] = await Promise.all([
@@ -243,6 +318,7 @@
     $("participant-link").href = `http://${host}:${health.viser_port}/`;
     driver.start();
     liveMapping();
+    pollServerDevices();
     refreshTrials();
     // A finished trial's metrics are stored a moment after it ends: keep the list fresh.
     setInterval(() => refreshTrials().catch(() => {}), 2000);

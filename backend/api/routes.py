@@ -18,6 +18,7 @@ from backend.api.access import COOKIE_NAME, is_experimenter, policy_of, require_
 from backend.api.schemas import (
     GamepadMapping,
     Health,
+    InputChoice,
     Login,
     SceneReset,
     TrialCreate,
@@ -27,7 +28,7 @@ from backend.api.schemas import (
 from backend.control.realtime import normal_priority
 from backend.control.service import ServiceError, TrialSpec
 from backend.robots.base import RobotError
-from backend.runtime import Runtime
+from backend.runtime import Runtime, ServerInputUnavailableError
 from sim.tasks import EXPERIMENTAL_TASKS, TASK_NAMES, TRAINING_TASKS, goal_names
 
 
@@ -258,6 +259,32 @@ def analysis(rt: RuntimeDep) -> HTMLResponse:
 def gamepad_mappings(rt: RuntimeDep) -> list[GamepadMapping]:
     """Every saved joystick mapping."""
     return rt.mappings.all()
+
+
+@router.put("/input")
+def choose_input(body: InputChoice, rt: RuntimeDep) -> dict[str, str]:
+    """Read the participant's input from a page or from the server's devices (between trials)."""
+    try:
+        rt.set_input(body.input)
+    except (ServiceError, ServerInputUnavailableError) as exc:
+        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
+    return {"input": rt.input}
+
+
+@router.get("/server-devices")
+def server_devices(rt: RuntimeDep) -> list[dict[str, Any]]:
+    """The stick and dial the service reads itself: axes by `ABS_*` code, buttons, live values.
+
+    409 unless the service runs with `--input server`. A device's mapping is
+    saved with `PUT /gamepad-mappings` (`gamepad_id` its `key`, `os`
+    `linux-evdev`) and applies within a second.
+    """
+    if rt.server_devices is None:
+        raise HTTPException(
+            status.HTTP_409_CONFLICT,
+            "the service reads a page's input: start it with --input server",
+        )
+    return rt.server_devices.live()
 
 
 @router.put("/gamepad-mappings")
