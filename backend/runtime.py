@@ -239,6 +239,6 @@ class Runtime:
     def export(self, out_dir: Path, files: Collection[str] | None = None) -> dict[str, int]:
         """Write every table as CSV with its codebook into ``out_dir``; row counts per file.
 
-        ``files`` writes only those files (see ``backend.storage.export.export_study``).
+        ``files`` writes only those files (see ``backend.export.csv.export_study``).
         """
         return self.store.export(out_dir, files=files)

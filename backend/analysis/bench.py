@@ -59,8 +59,8 @@ def bench_analyze(
 ) -> dict[str, Any]:
     """Build, export and analyse a synthetic study; the figures (see the module docstring)."""
     from backend.analysis.synthetic import build_synthetic_study  # noqa: PLC0415
+    from backend.export.csv import export_study  # noqa: PLC0415
     from backend.storage.db import make_engine, upgrade  # noqa: PLC0415
-    from backend.storage.export import export_study  # noqa: PLC0415
 
     say = progress or (lambda _: None)
     with tempfile.TemporaryDirectory(prefix="soalab-bench-analyze-") as tmp:

@@ -2,7 +2,7 @@
 
 An export is a folder or a zip file holding ``participants``, ``sessions``,
 ``trials``, ``survey_responses``, ``perception`` and ``codebook`` (see
-``backend.storage.export``), each as ``<name>.parquet`` or ``<name>.csv``
+``backend.export.csv``), each as ``<name>.parquet`` or ``<name>.csv``
 (Parquet preferred when both are there; in a zip, the files may sit in one
 sub-folder). Only the columns the analysis uses are read, and ``samples`` and
 ``events`` never are: the analysis needs trial-level data only, so it runs in

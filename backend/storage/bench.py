@@ -32,9 +32,9 @@ import numpy as np
 from sqlalchemy import delete
 
 from backend.control.sample import Sample
+from backend.export.csv import export_study
 from backend.stats import percentiles
 from backend.storage.db import make_engine, upgrade
-from backend.storage.export import export_study
 from backend.storage.models import SAMPLE_COLUMNS, Trial
 from backend.storage.repository import Repository
 from backend.storage.writer import InsertMethod, SampleWriter
@@ -317,7 +317,7 @@ def bench_export_parquet(
     ``parquet_rss_growth_mb`` are this process's resident memory during the
     Parquet export.
     """
-    from backend.storage.export_parquet import export_study_parquet  # noqa: PLC0415
+    from backend.export.parquet import export_study_parquet  # noqa: PLC0415
 
     base = Path(tempfile.mkdtemp(prefix="soalab-bench-parquet-"))
     figures: dict[str, Any] = {}

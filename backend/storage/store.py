@@ -27,8 +27,8 @@ from typing import Any, Final, Protocol
 
 from sqlalchemy import Engine, inspect
 
+from backend.export.csv import export_study
 from backend.storage.db import current_revision, make_engine, upgrade
-from backend.storage.export import export_study
 from backend.storage.models import EVENT_COLUMNS, TRIAL_COLUMNS, Trial
 from backend.storage.recorder import Recorder
 from backend.storage.repository import Repository
@@ -237,7 +237,7 @@ class DatabaseTrialStore:
         if self.writer is not None:
             self.writer.flush(self.flush_timeout_s)
         if fmt == "parquet":
-            from backend.storage.export_parquet import export_study_parquet  # noqa: PLC0415
+            from backend.export.parquet import export_study_parquet  # noqa: PLC0415
 
             return export_study_parquet(
                 self.engine, Path(out_dir), progress=progress, files=files

@@ -22,8 +22,8 @@ from backend.analysis import figures as fig
 from backend.analysis.run import analyze_export
 from backend.analysis.synthetic import build_synthetic_study
 from backend.cli import main
+from backend.export.csv import export_study
 from backend.storage.db import make_engine, upgrade
-from backend.storage.export import export_study
 
 ALPHAS = [0.0, 0.25, 0.5, 0.75, 1.0]
 ITEMS = ["obey", "control", "intended", "movement"]
@@ -195,7 +195,7 @@ def test_each_figure_shows_the_library_values(study, direct):
 
 
 def test_a_parquet_export_gives_the_same_results(study, tmp_path):
-    from backend.storage.export_parquet import export_study_parquet  # noqa: PLC0415
+    from backend.export.parquet import export_study_parquet  # noqa: PLC0415
 
     _, export, _, results = study
     engine = make_engine(f"sqlite:///{export.parent / 'soalab.db'}")

@@ -16,14 +16,14 @@ import numpy as np
 import pytest
 from sqlalchemy import func, select
 
-from backend.storage.bench import _RssSampler, make_sample_db
-from backend.storage.export import (
+from backend.export.csv import (
     CODEBOOK,
     CODEBOOK_VERSION,
     FILE_COLUMNS,
     export_study,
     samples_copy_sql,
 )
+from backend.storage.bench import _RssSampler, make_sample_db
 from backend.storage.models import SAMPLE_COLUMNS, Event, SampleRow, Trial
 from backend.storage.repository import Repository
 from backend.storage.rows import sample_row
@@ -268,7 +268,7 @@ def test_counts_match_the_database(engine, tmp_path):
 
 @pytest.mark.parametrize("workers", [1, 3])
 def test_sqlite_route_gives_the_same_file_with_any_number_of_workers(tmp_path, workers):
-    from backend.storage.export import export_samples_sqlite  # noqa: PLC0415
+    from backend.export.csv import export_samples_sqlite  # noqa: PLC0415
 
     db = tmp_path / "w.db"
     make_sample_db(db, 40_000)

@@ -19,7 +19,7 @@ import pytest
 from sqlalchemy import Engine
 from sqlalchemy.orm import Session
 
-from backend.storage.export import CODEBOOK, FILE_COLUMNS, export_study
+from backend.export.csv import CODEBOOK, FILE_COLUMNS, export_study
 from backend.storage.models import (
     EVENT_COLUMNS,
     SESSION_COLUMNS,
@@ -539,7 +539,7 @@ def test_a_stored_plan_that_cannot_be_read_leaves_its_session_out_of_perception(
         p = s.get(Participant, study.participant_ids["P002"])
         assert p is not None
         p.plan = {"not": "a plan"}
-    with caplog.at_level(logging.WARNING, logger="backend.storage.export"):
+    with caplog.at_level(logging.WARNING, logger="backend.export.csv"):
         result = export_study(engine, tmp_path)
     assert result.rows["perception.csv"] == 5
     assert {r["participant_code"] for r in _read(tmp_path / "perception.csv")} == {"P001"}

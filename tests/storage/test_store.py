@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import pytest
 
-from backend.storage.export import CODEBOOK
+from backend.export.csv import CODEBOOK
 from backend.storage.store import DatabaseTrialStore, StorageError
 from backend.storage.writer import WriterClosedError
 from tests.storage._helpers import make_sample

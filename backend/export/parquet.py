@@ -33,8 +33,7 @@ from typing import Any, Final
 
 from sqlalchemy import Engine, select
 
-from backend.storage.db import json_dumps
-from backend.storage.export import (
+from backend.export.csv import (
     CODEBOOK,
     CODEBOOK_VERSION,
     FILE_COLUMNS,
@@ -52,6 +51,7 @@ from backend.storage.export import (
     _trials_select,
     perception_rows,
 )
+from backend.storage.db import json_dumps
 from backend.storage.models import Event, SampleRow, StudySession, SurveyResponse, Trial
 
 #: Parquet's compression codec for every column.
