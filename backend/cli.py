@@ -326,8 +326,10 @@ def _cmd_export(args: argparse.Namespace) -> int:
     settings = _settings(data_dir=args.data_dir)
     store = DatabaseTrialStore.open(settings.resolved_database_url, writer=False)
     try:
-        counts = store.export(
-            args.out, progress=lambda msg: print(msg, flush=True), fmt=args.format
+        from backend.export import export_store  # noqa: PLC0415
+
+        counts = export_store(
+            store, args.out, progress=lambda msg: print(msg, flush=True), fmt=args.format
         )
     finally:
         store.close()
@@ -385,7 +387,7 @@ def _cmd_bench_analyze(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench_export(args: argparse.Namespace) -> int:
-    from backend.storage.bench import bench_export, bench_export_parquet  # noqa: PLC0415
+    from backend.export.bench import bench_export, bench_export_parquet  # noqa: PLC0415
 
     if args.format == "parquet":
         figures = bench_export_parquet(

@@ -241,4 +241,6 @@ class Runtime:
 
         ``files`` writes only those files (see ``backend.export.csv.export_study``).
         """
-        return self.store.export(out_dir, files=files)
+        from backend.export import export_store  # noqa: PLC0415
+
+        return export_store(self.store, out_dir, files=files)

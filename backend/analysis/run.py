@@ -27,6 +27,7 @@ from backend.analysis import rq
 from backend.analysis.load import REQUIRED_COLUMNS, load_export
 from backend.analysis.report import render
 from backend.analysis.selection import select
+from backend.export import export_store
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -158,7 +159,7 @@ def analyze_store(
 ) -> dict[str, Any]:
     """Export the study's trial-level files (no samples) to a temporary folder, analyse them."""
     with tempfile.TemporaryDirectory(prefix="soalab-analysis-") as tmp:
-        store.export(tmp, progress=progress, files=ANALYSIS_FILES)
+        export_store(store, tmp, progress=progress, files=ANALYSIS_FILES)
         return analyze_export(
             tmp, out, progress=progress, label=label, source=source or store.label
         )

@@ -3,3 +3,41 @@
 Above ``backend.storage`` (it reads the database) and ``backend.study`` (it asks
 the study which trial was accepted and which answer is right).
 """
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Collection
+from pathlib import Path
+from typing import Final
+
+from backend.export.csv import export_study
+from backend.storage.store import DatabaseTrialStore
+
+#: The formats ``export_store`` writes.
+EXPORT_FORMATS: Final = ("csv", "parquet")
+
+
+def export_store(
+    store: DatabaseTrialStore,
+    out_dir: str | os.PathLike[str],
+    progress: Callable[[str], None] | None = None,
+    *,
+    files: Collection[str] | None = None,
+    fmt: str = "csv",
+) -> dict[str, int]:
+    """Write every table of the study as CSV (or Parquet) with its codebook; rows per file.
+
+    Flushes the store's writer first, so everything recorded so far is exported.
+    ``files`` writes only those files (see ``backend.export.csv.export_study``).
+    """
+    if fmt not in EXPORT_FORMATS:
+        raise ValueError(f"export format must be one of {EXPORT_FORMATS}, got {fmt!r}")
+    store.flush()
+    if fmt == "parquet":
+        from backend.export.parquet import export_study_parquet  # noqa: PLC0415
+
+        return export_study_parquet(
+            store.engine, Path(out_dir), progress=progress, files=files
+        ).rows
+    return export_study(store.engine, Path(out_dir), progress=progress, files=files).rows

@@ -69,46 +69,42 @@ import threading
 import time
 import urllib.parse
 from collections import deque
-from collections.abc import Callable, Collection, Iterable, Iterator, Sequence
+from collections.abc import Callable, Collection, Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final
 
 from sqlalchemy import (
-    JSON,
     Boolean,
-    Column,
-    Connection,
     Double,
     Engine,
     Integer,
     Select,
     String,
     Table,
-    case,
-    func,
     select,
 )
 
+from backend.export.codebook import CODEBOOK, CODEBOOK_VERSION, FILE_COLUMNS
+from backend.export.queries import (
+    _participants_select,
+    _sessions_of_trials,
+    _sessions_select,
+    _survey_select,
+    _table,
+    _trials_select,
+    perception_rows,
+)
 from backend.storage.db import json_dumps
 from backend.storage.models import (
-    EVENT_COLUMNS,
     SAMPLE_COLUMNS,
-    SESSION_COLUMNS,
-    SURVEY_RESPONSE_COLUMNS,
-    TRIAL_COLUMNS,
     Event,
-    Participant,
     SampleRow,
     StudySession,
     SurveyResponse,
     Trial,
-    UTCDateTime,
 )
-from backend.study.instruments import DEMOGRAPHICS, INSTRUMENTS, PERCEPTION
-from backend.study.plan import Plan, PlanError, load_plan
-from backend.vocabulary import PerceptionAnswer
 
 log = logging.getLogger(__name__)
 
@@ -120,287 +116,6 @@ _CSV_BYTES_PER_ROW: Final = 820
 _BUSY_TIMEOUT_MS: Final = 10_000
 #: The smallest SQLite integer: the tick of the type-witness row, sorted before every real tick.
 _WITNESS_TICK: Final = -(2**63)
-
-#: Version of the exported files' columns and their meanings, written in every row of
-#: codebook.csv (``codebook_version``). Raise it whenever a column is added, removed or
-#: changes meaning: ``backend.analysis`` refuses an export whose version it does not know.
-CODEBOOK_VERSION: Final = 1
-
-_CONVENTIONS: Final = (
-    "Floats are the shortest decimal that reads back to the identical double. "
-    "An empty field is NULL (for floats: not finite). Booleans are 1/0. Times of day "
-    "are ISO 8601 UTC (…Z). Strings may be quoted."
-)
-
-
-@dataclass(frozen=True)
-class CodebookEntry:
-    """One column of one exported file.
-
-    ``values`` lists every value a categorical column may hold (its vocabulary);
-    empty for the others.
-    """
-
-    file: str
-    column: str
-    type: str
-    unit: str
-    meaning: str
-    values: tuple[str, ...] = ()
-
-
-def _e(
-    file: str, column: str, type_: str, unit: str, meaning: str, values: Iterable[str] = ()
-) -> CodebookEntry:
-    return CodebookEntry(file, column, type_, unit, meaning, tuple(str(v) for v in values))
-
-
-def _column_type(col: Column[Any]) -> str:
-    """The codebook's type of a model column (from its SQL type)."""
-    t = col.type
-    if isinstance(t, UTCDateTime):
-        return "timestamp"
-    if isinstance(t, JSON):
-        return "json"
-    if isinstance(t, Boolean):
-        return "boolean"
-    if isinstance(t, Integer):  # BigInteger too
-        return "integer"
-    if isinstance(t, Double):
-        return "float"
-    if isinstance(t, String):  # Text too
-        return "string"
-    raise TypeError(f"no codebook type for column {col.name} of type {t}")  # pragma: no cover
-
-
-def _from_model(file: str, model: type[Any], column: str) -> CodebookEntry:
-    """A file's column exported as the model's column is: the model's ``info`` says what it is."""
-    col = model.__table__.c[column]
-    info = col.info
-    if "doc" not in info:  # pragma: no cover - a programming error, caught by the tests
-        raise AssertionError(f"{model.__name__}.{column} has no info doc for the codebook")
-    vocabulary = info.get("values")
-    return _e(file, column, _column_type(col), info.get("unit", ""), info["doc"], vocabulary or ())
-
-
-#: Columns of ``sessions`` never exported (the tablet's token, even hashed, is a credential).
-_SESSION_SECRET_COLUMNS: Final = frozenset({"tablet_token_sha256"})
-#: The demographics items, one participants.csv column each (the instrument's item ids).
-DEMOGRAPHIC_ITEMS: Final[tuple[str, ...]] = tuple(i.id for i in DEMOGRAPHICS.items)
-#: The perception test's comparison item ("Which trial had more assistance?").
-PERCEPTION_ITEM: Final = "more_assistance"
-assert PERCEPTION_ITEM in {i.id for i in PERCEPTION.items}
-
-#: The header of each exported file, in the order the files are written.
-FILE_COLUMNS: Final[dict[str, tuple[str, ...]]] = {
-    "participants.csv": (
-        "id",
-        "code",
-        "seed",
-        "plan_generator",
-        "plan_version",
-        "created_at",
-        *DEMOGRAPHIC_ITEMS,
-        "demographics_instrument_hash",
-    ),
-    "sessions.csv": (
-        *(c for c in SESSION_COLUMNS if c not in _SESSION_SECRET_COLUMNS),
-        "participant_code",
-    ),
-    "trials.csv": (
-        *TRIAL_COLUMNS,
-        "participant_code",
-    ),
-    "survey_responses.csv": (*SURVEY_RESPONSE_COLUMNS, "participant_code"),
-    "perception.csv": (
-        "session_id",
-        "participant_code",
-        "round",
-        "alpha_first",
-        "alpha_second",
-        "delta",
-        "trial_first_id",
-        "trial_second_id",
-        "answer",
-        "correct_answer",
-        "correct",
-    ),
-    "events.csv": EVENT_COLUMNS,
-    "samples.csv": SAMPLE_COLUMNS,
-    "codebook.csv": (
-        "file",
-        "column",
-        "type",
-        "unit",
-        "meaning",
-        "values",
-        "codebook_version",
-    ),
-}
-
-_CODE_MEANING: Final = "participant's pseudonymous code (participants.csv code)"
-
-
-def _participant_codebook() -> list[CodebookEntry]:
-    f = "participants.csv"
-    out = [_from_model(f, Participant, c) for c in FILE_COLUMNS[f][:6]]
-    for item in DEMOGRAPHICS.items:
-        out.append(
-            _e(
-                f,
-                item.id,
-                "string",
-                "",
-                f"demographics answer to “{item.text}” (declined = prefer not to say); "
-                "empty = not answered. From the participant's newest session with "
-                "demographics answers",
-                item.values,
-            )
-        )
-    out.append(
-        _e(
-            f,
-            "demographics_instrument_hash",
-            "string",
-            "",
-            "hash of the demographics wording answered (survey_responses.csv "
-            "instrument_hash); empty = not answered",
-        )
-    )
-    return out
-
-
-def _session_codebook() -> list[CodebookEntry]:
-    f = "sessions.csv"
-    return [
-        *(_from_model(f, StudySession, c) for c in FILE_COLUMNS[f][:-1]),
-        _e(f, "participant_code", "string", "", _CODE_MEANING),
-    ]
-
-
-def _trial_codebook() -> list[CodebookEntry]:
-    f = "trials.csv"
-    return [
-        *(_from_model(f, Trial, c) for c in FILE_COLUMNS[f][:-1]),
-        _e(f, "participant_code", "string", "", _CODE_MEANING + "; empty outside a session"),
-    ]
-
-
-#: Survey columns whose vocabulary is the study's instruments (not a StrEnum: the
-#: instruments are the one definition of their ids and options).
-_SURVEY_VALUES: Final[dict[str, tuple[str, ...]]] = {
-    "instrument": tuple(INSTRUMENTS),
-    "item": tuple(dict.fromkeys(it.id for i in INSTRUMENTS.values() for it in i.items)),
-    "raw": tuple(
-        dict.fromkeys(v for i in INSTRUMENTS.values() for it in i.items for v in it.values)
-    ),
-}
-
-
-def _survey_codebook() -> list[CodebookEntry]:
-    f = "survey_responses.csv"
-    out = []
-    for c in FILE_COLUMNS[f][:-1]:
-        e = _from_model(f, SurveyResponse, c)
-        if c in _SURVEY_VALUES:
-            e = dataclasses.replace(e, values=_SURVEY_VALUES[c])
-        out.append(e)
-    return [*out, _e(f, "participant_code", "string", "", _CODE_MEANING)]
-
-
-def _perception_codebook() -> list[CodebookEntry]:
-    f = "perception.csv"
-    accepted = (
-        "trial the experimenter accepted for the step (success_confirmed set; the newest "
-        "attempt if several); empty = none yet"
-    )
-    return [
-        _e(f, "session_id", "integer", "", "session (sessions.csv id)"),
-        _e(f, "participant_code", "string", "", _CODE_MEANING),
-        _e(f, "round", "integer", "", "perception test round, 1-5, in plan order"),
-        _e(f, "alpha_first", "float", "1", "alpha of the round's first trial (the plan's)"),
-        _e(f, "alpha_second", "float", "1", "alpha of the round's second trial (the plan's)"),
-        _e(f, "delta", "float", "1", "Δ = |alpha_first − alpha_second|"),
-        _e(f, "trial_first_id", "integer", "", "first trial of the round: " + accepted),
-        _e(f, "trial_second_id", "integer", "", "second trial of the round: " + accepted),
-        _e(
-            f,
-            "answer",
-            "string",
-            "",
-            "“Which trial had more assistance?” (survey_responses.csv raw of "
-            "perception more_assistance); empty = not answered",
-            PerceptionAnswer,
-        ),
-        _e(
-            f,
-            "correct_answer",
-            "string",
-            "",
-            "the trial with the higher alpha (equal when Δ = 0)",
-            PerceptionAnswer,
-        ),
-        _e(
-            f,
-            "correct",
-            "boolean",
-            "",
-            "answer is correct_answer (1) or not (0); empty = not answered",
-        ),
-    ]
-
-
-def _event_codebook() -> list[CodebookEntry]:
-    f = "events.csv"
-    return [_from_model(f, Event, c) for c in FILE_COLUMNS[f]]
-
-
-def _sample_codebook() -> list[CodebookEntry]:
-    f = "samples.csv"
-    return [_from_model(f, SampleRow, c) for c in FILE_COLUMNS[f]]
-
-
-def _codebook_codebook() -> list[CodebookEntry]:
-    f = "codebook.csv"
-    return [
-        _e(f, "file", "string", "", "exported file the column belongs to"),
-        _e(f, "column", "string", "", "column name (the file's header)"),
-        _e(f, "type", "string", "", "integer, float, boolean, string, timestamp or json"),
-        _e(f, "unit", "string", "", "unit of the values (1 = dimensionless; empty = none)"),
-        _e(f, "meaning", "string", "", "what the column holds. " + _CONVENTIONS),
-        _e(
-            f,
-            "values",
-            "string",
-            "",
-            "every value a categorical column may hold, separated by |; empty for "
-            "the other columns",
-        ),
-        _e(
-            f,
-            "codebook_version",
-            "integer",
-            "",
-            "version of the export's columns and meanings (the same in every row); it "
-            "changes whenever a column is added, removed or changes meaning",
-        ),
-    ]
-
-
-_CODEBOOK_PARTS: Final[dict[str, Callable[[], list[CodebookEntry]]]] = {
-    "participants.csv": _participant_codebook,
-    "sessions.csv": _session_codebook,
-    "trials.csv": _trial_codebook,
-    "survey_responses.csv": _survey_codebook,
-    "perception.csv": _perception_codebook,
-    "events.csv": _event_codebook,
-    "samples.csv": _sample_codebook,
-    "codebook.csv": _codebook_codebook,
-}
-#: Every column of every exported file, in file and column order.
-CODEBOOK: Final[tuple[CodebookEntry, ...]] = tuple(
-    e for name in FILE_COLUMNS for e in _CODEBOOK_PARTS[name]()
-)
 
 
 @dataclass
@@ -531,115 +246,6 @@ def export_study(
     return result
 
 
-# -- generic route (every file but samples; samples on other databases) -------------------
-
-
-def _table(model: type[Any]) -> Table:
-    """The ``Table`` of a declarative model (typed for mypy)."""
-    table: Table = model.__table__
-    return table
-
-
-def _sessions_of_trials(trial_ids: Sequence[int]) -> Select[Any]:
-    """The ids of the sessions the trials ``trial_ids`` belong to (a subquery)."""
-    trials_t = _table(Trial)
-    return select(trials_t.c.session_id).where(
-        trials_t.c.id.in_(trial_ids), trials_t.c.session_id.is_not(None)
-    )
-
-
-def _participants_select(in_sessions: Select[Any] | None) -> Select[Any]:
-    """participants.csv: each participant with the demographics of their newest session.
-
-    The demographics answers are pivoted in SQL (one column per item), from the
-    newest of the participant's sessions that has any demographics answer.
-    ``in_sessions`` (a subquery of session ids) limits it to those sessions'
-    participants.
-    """
-    p, s, sr = _table(Participant), _table(StudySession), _table(SurveyResponse)
-    is_demographics = sr.c.instrument == DEMOGRAPHICS.id
-    newest = (
-        select(s.c.participant_id, func.max(sr.c.session_id).label("session_id"))
-        .select_from(sr.join(s, s.c.id == sr.c.session_id))
-        .where(is_demographics)
-        .group_by(s.c.participant_id)
-        .subquery("demographics_session")
-    )
-    answers = (
-        select(
-            sr.c.session_id,
-            *(
-                func.max(case((sr.c.item == item, sr.c.raw))).label(item)
-                for item in DEMOGRAPHIC_ITEMS
-            ),
-            func.max(sr.c.instrument_hash).label("demographics_instrument_hash"),
-        )
-        .where(is_demographics)
-        .group_by(sr.c.session_id)
-        .subquery("demographics")
-    )
-    stmt = (
-        select(
-            p.c.id,
-            p.c.code,
-            p.c.seed,
-            p.c.plan_generator,
-            p.c.plan_version,
-            p.c.created_at,
-            *(answers.c[item] for item in DEMOGRAPHIC_ITEMS),
-            answers.c.demographics_instrument_hash,
-        )
-        .select_from(
-            p.outerjoin(newest, newest.c.participant_id == p.c.id).outerjoin(
-                answers, answers.c.session_id == newest.c.session_id
-            )
-        )
-        .order_by(p.c.id)
-    )
-    if in_sessions is not None:
-        stmt = stmt.where(p.c.id.in_(select(s.c.participant_id).where(s.c.id.in_(in_sessions))))
-    return stmt
-
-
-def _sessions_select(where: Any) -> Select[Any]:
-    """sessions.csv: every session column but the token's hash, with the participant's code."""
-    s, p = _table(StudySession), _table(Participant)
-    cols = [s.c[name] for name in FILE_COLUMNS["sessions.csv"][:-1]]
-    stmt = (
-        select(*cols, p.c.code.label("participant_code"))
-        .select_from(s.outerjoin(p, p.c.id == s.c.participant_id))
-        .order_by(s.c.id)
-    )
-    return stmt if where is None else stmt.where(where)
-
-
-def _trials_select(where: Any) -> Select[Any]:
-    """trials.csv: every trial column, with the code of the session's participant."""
-    t, s, p = _table(Trial), _table(StudySession), _table(Participant)
-    cols = [t.c[name] for name in FILE_COLUMNS["trials.csv"][:-1]]
-    stmt = (
-        select(*cols, p.c.code.label("participant_code"))
-        .select_from(
-            t.outerjoin(s, s.c.id == t.c.session_id).outerjoin(p, p.c.id == s.c.participant_id)
-        )
-        .order_by(t.c.id)
-    )
-    return stmt if where is None else stmt.where(where)
-
-
-def _survey_select(where: Any) -> Select[Any]:
-    """survey_responses.csv: every response column, with the participant's code."""
-    sr, s, p = _table(SurveyResponse), _table(StudySession), _table(Participant)
-    stmt = (
-        select(*sr.columns, p.c.code.label("participant_code"))
-        .select_from(
-            sr.outerjoin(s, s.c.id == sr.c.session_id).outerjoin(p, p.c.id == s.c.participant_id)
-        )
-        .order_by(sr.c.id)
-    )
-    return stmt if where is None else stmt.where(where)
-
-
 def _export_select(
     engine: Engine, stmt: Select[Any], name: str, path: Path, chunk_rows: int = 5000
 ) -> int:
@@ -659,154 +265,6 @@ def _export_select(
             w.writerows([[format_value(v) for v in row] for row in rows])
             n += len(rows)
     return n
-
-
-@dataclass(frozen=True)
-class _RoundSteps:
-    """One perception round of a plan and the ids of its steps (None when the plan lacks one)."""
-
-    round: int
-    alpha_first: float
-    alpha_second: float
-    delta: float
-    correct_answer: str
-    first_step: str | None
-    second_step: str | None
-    survey_step: str | None
-
-
-def _plan_rounds(plan: Plan) -> list[_RoundSteps]:
-    """The perception rounds of ``plan`` with their trial and survey step ids, in round order."""
-    trial_steps: dict[tuple[int, int], str] = {}
-    survey_steps: dict[int, str] = {}
-    for step in plan.steps:
-        if step.round is None:
-            continue
-        if step.kind == "trial" and step.pair_position is not None:
-            trial_steps[(step.round, step.pair_position)] = step.id
-        elif step.kind == "survey" and PERCEPTION.id in step.instruments:
-            survey_steps[step.round] = step.id
-    return [
-        _RoundSteps(
-            round=r.round,
-            alpha_first=r.alpha_first,
-            alpha_second=r.alpha_second,
-            delta=r.delta,
-            correct_answer=r.correct_answer,
-            first_step=trial_steps.get((r.round, 1)),
-            second_step=trial_steps.get((r.round, 2)),
-            survey_step=survey_steps.get(r.round),
-        )
-        for r in sorted(plan.perception_rounds, key=lambda r: r.round)
-    ]
-
-
-def _accepted_trials(
-    conn: Connection, session_ids: Sequence[int], steps: set[str]
-) -> dict[tuple[int, str], int]:
-    """{(session_id, step): the accepted trial} among ``steps`` of the sessions.
-
-    Accepted: ``success_confirmed`` set; of several, the newest attempt (then the newest id).
-    """
-    if not session_ids or not steps:
-        return {}
-    t = _table(Trial)
-    stmt = (
-        select(t.c.session_id, t.c.step, t.c.id)
-        .where(
-            t.c.session_id.in_(session_ids),
-            t.c.step.in_(sorted(steps)),
-            t.c.success_confirmed.is_not(None),
-        )
-        .order_by(t.c.session_id, t.c.step, func.coalesce(t.c.attempt, 0).desc(), t.c.id.desc())
-    )
-    out: dict[tuple[int, str], int] = {}
-    for session_id, step, trial_id in conn.execute(stmt):
-        out.setdefault((int(session_id), str(step)), int(trial_id))
-    return out
-
-
-def _perception_answers(
-    conn: Connection, session_ids: Sequence[int], steps: set[str]
-) -> dict[tuple[int, str], str]:
-    """{(session_id, survey step): raw answer of the comparison item} of the sessions."""
-    if not session_ids or not steps:
-        return {}
-    sr = _table(SurveyResponse)
-    stmt = select(sr.c.session_id, sr.c.step, sr.c.raw).where(
-        sr.c.session_id.in_(session_ids),
-        sr.c.step.in_(sorted(steps)),
-        sr.c.instrument == PERCEPTION.id,
-        sr.c.item == PERCEPTION_ITEM,
-    )
-    return {(int(sid), str(step)): str(raw) for sid, step, raw in conn.execute(stmt)}
-
-
-def _session_rounds(session_id: int, plan_json: Any) -> list[_RoundSteps]:
-    """The perception rounds of a session's stored plan (none, logged, if it cannot be read)."""
-    if plan_json is None:
-        return []
-    try:
-        return _plan_rounds(load_plan(plan_json))
-    except PlanError as exc:
-        log.warning("perception.csv: session %s left out: %s", session_id, exc)
-        return []
-
-
-def perception_rows(
-    engine: Engine, where: Any, chunk_sessions: int = 200
-) -> Iterator[tuple[Any, ...]]:
-    """perception.csv's rows (Python values): one per round of every session, in order.
-
-    From each session's plan and the database. Sessions are read
-    ``chunk_sessions`` at a time; for each chunk one query finds the accepted
-    trials and one the answers, on a second connection (the first one is
-    streaming the sessions).
-    """
-    s, p = _table(StudySession), _table(Participant)
-    stmt = (
-        select(s.c.id, p.c.code, p.c.plan)
-        .select_from(s.outerjoin(p, p.c.id == s.c.participant_id))
-        .order_by(s.c.id)
-    )
-    if where is not None:
-        stmt = stmt.where(where)
-    with engine.connect() as conn, engine.connect() as lookup:
-        result = conn.execution_options(stream_results=True, yield_per=chunk_sessions).execute(stmt)
-        for part in result.partitions():
-            sessions = [
-                (int(sid), code, _session_rounds(int(sid), plan)) for sid, code, plan in part
-            ]
-            session_ids = [sid for sid, _, rounds in sessions if rounds]
-            trial_steps = {
-                step
-                for _, _, rounds in sessions
-                for r in rounds
-                for step in (r.first_step, r.second_step)
-                if step is not None
-            }
-            survey_steps = {
-                r.survey_step for _, _, rounds in sessions for r in rounds if r.survey_step
-            }
-            accepted = _accepted_trials(lookup, session_ids, trial_steps)
-            answers = _perception_answers(lookup, session_ids, survey_steps)
-            lookup.rollback()  # end the lookup's read transaction between chunks
-            for sid, code, rounds in sessions:
-                for r in rounds:
-                    answer = None if r.survey_step is None else answers.get((sid, r.survey_step))
-                    yield (
-                        sid,
-                        code,
-                        r.round,
-                        r.alpha_first,
-                        r.alpha_second,
-                        r.delta,
-                        None if r.first_step is None else accepted.get((sid, r.first_step)),
-                        None if r.second_step is None else accepted.get((sid, r.second_step)),
-                        answer,
-                        str(r.correct_answer),
-                        None if answer is None else answer == r.correct_answer,
-                    )
 
 
 def _export_perception(engine: Engine, path: Path, where: Any) -> int:

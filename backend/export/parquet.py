@@ -33,19 +33,19 @@ from typing import Any, Final
 
 from sqlalchemy import Engine, select
 
+from backend.export.codebook import CODEBOOK, CODEBOOK_VERSION, FILE_COLUMNS
 from backend.export.csv import (
-    CODEBOOK,
-    CODEBOOK_VERSION,
-    FILE_COLUMNS,
     ExportResult,
     Progress,
     _in_order,
-    _participants_select,
-    _sessions_of_trials,
-    _sessions_select,
     _sqlite_block_sql,
     _sqlite_blocks,
     _sqlite_path,
+)
+from backend.export.queries import (
+    _participants_select,
+    _sessions_of_trials,
+    _sessions_select,
     _survey_select,
     _table,
     _trials_select,

@@ -21,21 +21,16 @@ import dataclasses
 import datetime as dt
 import logging
 import os
-from collections.abc import Callable, Collection, Mapping
-from pathlib import Path
-from typing import Any, Final, Protocol
+from collections.abc import Mapping
+from typing import Any, Protocol
 
 from sqlalchemy import Engine, inspect
 
-from backend.export.csv import export_study
 from backend.storage.db import current_revision, make_engine, upgrade
 from backend.storage.models import EVENT_COLUMNS, TRIAL_COLUMNS, Trial
 from backend.storage.recorder import Recorder
 from backend.storage.repository import Repository
 from backend.storage.writer import SampleWriter
-
-#: The formats ``export`` writes.
-EXPORT_FORMATS: Final = ("csv", "parquet")
 
 log = logging.getLogger(__name__)
 
@@ -218,31 +213,6 @@ class DatabaseTrialStore:
         if self.writer is None:
             return True
         return self.writer.flush(self.flush_timeout_s if timeout is None else timeout)
-
-    def export(
-        self,
-        out_dir: str | os.PathLike[str],
-        progress: Callable[[str], None] | None = None,
-        *,
-        files: Collection[str] | None = None,
-        fmt: str = "csv",
-    ) -> dict[str, int]:
-        """Write every table of the study as CSV (or Parquet) with its codebook; rows per file.
-
-        Flushes the writer first, so everything recorded so far is exported.
-        ``files`` writes only those files (see ``export_study``).
-        """
-        if fmt not in EXPORT_FORMATS:
-            raise ValueError(f"export format must be one of {EXPORT_FORMATS}, got {fmt!r}")
-        if self.writer is not None:
-            self.writer.flush(self.flush_timeout_s)
-        if fmt == "parquet":
-            from backend.export.parquet import export_study_parquet  # noqa: PLC0415
-
-            return export_study_parquet(
-                self.engine, Path(out_dir), progress=progress, files=files
-            ).rows
-        return export_study(self.engine, Path(out_dir), progress=progress, files=files).rows
 
     def close(self) -> bool:
         """Flush and stop the writer, release the database; False if samples were lost."""

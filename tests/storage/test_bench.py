@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import sqlite3
 
-from backend.storage.bench import bench_export, bench_writer, make_sample_db
+from backend.export.bench import bench_export
+from backend.storage.bench import bench_writer, make_sample_db
 
 
 def test_make_sample_db_builds_realistic_rows(tmp_path):

@@ -16,13 +16,8 @@ import numpy as np
 import pytest
 from sqlalchemy import func, select
 
-from backend.export.csv import (
-    CODEBOOK,
-    CODEBOOK_VERSION,
-    FILE_COLUMNS,
-    export_study,
-    samples_copy_sql,
-)
+from backend.export.codebook import CODEBOOK, CODEBOOK_VERSION, FILE_COLUMNS
+from backend.export.csv import export_study, samples_copy_sql
 from backend.storage.bench import _RssSampler, make_sample_db
 from backend.storage.models import SAMPLE_COLUMNS, Event, SampleRow, Trial
 from backend.storage.repository import Repository

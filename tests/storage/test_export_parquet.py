@@ -7,7 +7,8 @@ import csv
 import pyarrow.parquet as pq
 import pytest
 
-from backend.export.csv import FILE_COLUMNS, format_value
+from backend.export.codebook import FILE_COLUMNS
+from backend.export.csv import format_value
 from backend.export.parquet import arrow_schema, export_study_parquet, parquet_name
 from tests.storage.test_export_study import build_study, exported  # noqa: F401 - a fixture
 

@@ -19,7 +19,8 @@ import pytest
 from sqlalchemy import Engine
 from sqlalchemy.orm import Session
 
-from backend.export.csv import CODEBOOK, FILE_COLUMNS, export_study
+from backend.export.codebook import CODEBOOK, FILE_COLUMNS
+from backend.export.csv import export_study
 from backend.storage.models import (
     EVENT_COLUMNS,
     SESSION_COLUMNS,

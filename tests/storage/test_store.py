@@ -7,7 +7,8 @@ from dataclasses import dataclass
 
 import pytest
 
-from backend.export.csv import CODEBOOK
+from backend.export import export_store
+from backend.export.codebook import CODEBOOK
 from backend.storage.store import DatabaseTrialStore, StorageError
 from backend.storage.writer import WriterClosedError
 from tests.storage._helpers import make_sample
@@ -47,7 +48,7 @@ def test_a_trial_through_the_store(db_url, tmp_path):
         assert kinds == [("trial_start", trial_id), ("trial_end", trial_id), ("button", trial_id)]
         assert store.list_events(trial_id + 1) == []
         assert store.get_trial(trial_id + 1) is None
-        counts = store.export(tmp_path / "export")
+        counts = export_store(store, tmp_path / "export")
         assert counts == {
             "participants.csv": 0,
             "sessions.csv": 0,

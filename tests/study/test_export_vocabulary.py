@@ -15,7 +15,8 @@ import json
 import math
 from pathlib import Path
 
-from backend.export.csv import FILE_COLUMNS, export_study, read_codebook
+from backend.export.codebook import FILE_COLUMNS
+from backend.export.csv import export_study, read_codebook
 from backend.vocabulary import EventKind, GraspPhase
 from tests.study.test_study_service import (  # noqa: F401 - open_rig is a fixture
     enrol_and_start,
