@@ -578,7 +578,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--format",
         choices=("csv", "parquet"),
         default="csv",
-        help="csv: against sqlite3's CLI; parquet: size and time against our CSV",
+        help=(
+            "csv: against sqlite3's CLI, on noisy random doubles; parquet: size and time "
+            "against our CSV, on samples shaped like the twin's recordings (smooth TCP "
+            "paths at 500 Hz, alpha mostly constant, flags mostly false)"
+        ),
     )
     bexp.add_argument("--json", action="store_true", help="last stdout line: one JSON object")
     bexp.set_defaults(func=_cmd_bench_export)

@@ -147,8 +147,11 @@ def bench_export_parquet(
     """Export ``rows`` samples as CSV and as Parquet (``export_study_parquet``); figures.
 
     Builds the database in a temporary folder unless ``db_path`` names one made
-    by ``make_sample_db``. Each of ``repeat`` rounds writes the CSV export, then
-    the Parquet export; the best time of each is compared. ``size_ratio`` =
+    by ``make_sample_db``: samples shaped like the twin's recordings (``recorded=True``:
+    smooth TCP paths at 500 Hz, α mostly constant, flags mostly false), because noisy
+    random doubles, which no codec compresses, understate Parquet's gain (3.2x smaller
+    against 7.4x on recorded rehearsal samples). Each of ``repeat`` rounds writes the
+    CSV export, then the Parquet export; the best time of each is compared. ``size_ratio`` =
     samples.csv / samples.parquet bytes (> 1: Parquet is smaller), ``time_ratio``
     = CSV s / Parquet s (> 1: Parquet is faster). ``parquet_peak_rss_mb`` and
     ``parquet_rss_growth_mb`` are this process's resident memory during the
@@ -162,7 +165,7 @@ def bench_export_parquet(
         if db_path is None:
             db = base / "bench.db"
             _say(progress, f"generating {rows:,} samples in {db} ...")
-            figures["generate_s"] = make_sample_db(db, rows, progress=progress)
+            figures["generate_s"] = make_sample_db(db, rows, recorded=True, progress=progress)
         else:
             db = Path(db_path)
         with sqlite3.connect(db) as con:

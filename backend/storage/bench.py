@@ -88,14 +88,109 @@ def _base_trial_columns(m: int, seed: int) -> dict[str, np.ndarray]:
     return cols
 
 
+def _min_jerk(s: np.ndarray) -> np.ndarray:
+    """The minimum-jerk profile 10 s^3 - 15 s^4 + 6 s^5 of ``s`` in [0, 1] (0 to 1)."""
+    s = np.clip(s, 0.0, 1.0)
+    return s**3 * (10 - 15 * s + 6 * s**2)
+
+
+def _recorded_trial_columns(m: int, seed: int) -> dict[str, np.ndarray]:
+    """``m`` ticks of one trial shaped like the twin's recordings, one array per column.
+
+    What the twin and the scripted participant write at 500 Hz: the TCP follows a
+    smooth (minimum-jerk) path from home to a seeded goal, then the robot's own grasp
+    (5 cm down, close, lift); the joystick holds gamepad-quantised values for a few
+    hundred ms at a time and is released for the grasp; α stays at 0.5 but for a
+    couple of dial steps; the orientation barely changes; the safety flags are false
+    but for a stale input in the first ticks. Doubles are full precision (no rounding).
+    """
+    rng = np.random.default_rng(seed)
+    k = np.arange(m)
+    t = k * 0.002
+    cols: dict[str, np.ndarray] = {"tick": k, "t": t}
+    reach = int(m * 0.7)  # the participant's reach; then the grasp
+    goal = np.array([0.45, 0.0, 0.05]) + rng.uniform(-0.15, 0.15, 3) * (1, 1, 0.2)
+    home = np.array([0.30, 0.0, 0.30])
+    s = _min_jerk(k / max(reach, 1))
+    p = home[None, :] + s[:, None] * (goal - home)[None, :]
+    g = np.clip((k - reach) / max(m - reach, 1), 0.0, 1.0)
+    p[:, 2] += -0.05 * _min_jerk(g / 0.3) + 0.15 * _min_jerk((g - 0.6) / 0.4)
+    v = np.gradient(p, 0.002, axis=0)
+    for j, ax in enumerate("xyz"):
+        cols[f"p_tcp_{ax}"] = p[:, j]
+        cols[f"v_measured_{ax}"] = v[:, j]
+        cols[f"v_sent_{ax}"] = np.concatenate([v[1:, j], v[-1:, j]])
+    # the joystick: a new quantised reading every 100-400 ms while reaching, then released
+    joy = np.zeros((m, 3))
+    i = 0
+    while i < reach:
+        n = int(rng.integers(50, 200))
+        direction = (goal - p[i])[:2]
+        direction = direction / max(float(np.linalg.norm(direction)), 1e-9)
+        raw = np.round(np.array([direction[0], direction[1], 0.0]) * 32767 * rng.uniform(0.4, 1))
+        joy[i : min(i + n, reach)] = raw / 32767
+        i += n
+    alpha = np.full(m, 0.5)
+    for step in sorted(rng.integers(0, reach, 2)):
+        alpha[step:] = np.round(alpha[step] + rng.choice([-0.05, 0.05]), 2)
+    cols["alpha"] = alpha
+    for j, c in enumerate(("joy_x", "joy_y", "joy_twist")):
+        cols[c] = joy[:, j]
+    a_user = 0.1 * np.stack([joy[:, 0], joy[:, 1], np.zeros(m)], axis=1)
+    a_robot = np.where((k < reach)[:, None], v, 0.0)
+    a_out = alpha[:, None] * a_robot + (1 - alpha[:, None]) * a_user
+    for name, a in (("a_user", a_user), ("a_robot", a_robot), ("a_out", a_out)):
+        for j, ax in enumerate("xyz"):
+            cols[f"{name}_{ax}"] = a[:, j]
+    cols["grasp_button"] = (k >= reach) & (k < reach + 25)
+    cols["input_age"] = np.where(k < 5, np.inf, (t % (1 / 60)) + 0.0004)
+    nu, nr = np.linalg.norm(a_user, axis=1), np.linalg.norm(a_robot, axis=1)
+    cos = np.einsum("ij,ij->i", a_user, a_robot) / np.maximum(nu * nr, 1e-12)
+    cols["theta_d"] = np.where((nu > 1e-9) & (nr > 1e-9), np.arccos(np.clip(cos, -1, 1)), np.nan)
+    yaw = 0.05 * s
+    # gripper pointing down, turning slowly about z: q_z(yaw) * (0, 1, 0, 0)
+    quat = (0.0 * yaw, np.cos(yaw / 2), np.sin(yaw / 2), 0.0 * yaw)
+    for j, ax in enumerate("wxyz"):
+        cols[f"quat_tcp_{ax}"] = quat[j]
+    q_home = rng.uniform(-1, 1, 7)
+    q_goal = q_home + rng.uniform(-0.6, 0.6, 7)
+    for j in range(1, 8):
+        q = q_home[j - 1] + s * (q_goal - q_home)[j - 1]
+        cols[f"q{j}"] = q
+        cols[f"dq{j}"] = np.gradient(q, 0.002)
+    cols["gripper_opening"] = 0.085 - 0.035 * _min_jerk((g - 0.3) / 0.2)
+    phase = np.full(m, "idle", dtype=object)
+    phase[(g > 0) & (g < 0.3)] = "approach"
+    phase[(g >= 0.3) & (g < 0.6)] = "close"
+    phase[(g >= 0.6) & (g < 1.0)] = "lift"
+    phase[g >= 1.0] = "succeeded"
+    cols["grasp_phase"] = phase
+    cols["before_start"] = np.zeros(m, dtype=bool)
+    for c in ("speed_limited", "workspace_limited", "goal_limited", "estop"):
+        cols[c] = np.zeros(m, dtype=bool)
+    cols["stale_input"] = k < 5
+    return cols
+
+
+#: Distinct generated trials in a ``recorded`` sample database (then copied): more ticks
+#: than a Parquet row group (65 536) apart, so no codec sees a trial repeated.
+_RECORDED_BASE_TRIALS = 8
+
+
 def make_sample_db(
     path: str | os.PathLike[str],
     rows: int,
     *,
     seed: int = 0,
+    recorded: bool = False,
     progress: Progress | None = None,
 ) -> float:
-    """Create (replacing) an SQLite database at ``path`` with ``rows`` samples; seconds taken."""
+    """Create (replacing) an SQLite database at ``path`` with ``rows`` samples; seconds taken.
+
+    ``recorded=False``: one trial of noisy full-precision doubles (``_base_trial_columns``),
+    copied; ``recorded=True``: ``_RECORDED_BASE_TRIALS`` distinct trials shaped like the
+    twin's recordings (``_recorded_trial_columns``), copied.
+    """
     t0 = time.perf_counter()
     path = os.fspath(path)
     for suffix in ("", "-wal", "-shm"):
@@ -113,22 +208,31 @@ def make_sample_db(
             [(i + 1,) for i in range(n_trials)],
         )
         m = min(rows, TICKS_PER_TRIAL)
-        cols = _base_trial_columns(m, seed)
-        cols["trial_id"] = np.ones(m, dtype=np.int64)
-        lists = []
-        for name in SAMPLE_COLUMNS:
-            a = cols[name]
-            if a.dtype == np.float64:
-                lists.append([x if math.isfinite(x) else None for x in a.tolist()])
-            else:
-                lists.append(a.tolist())
+        base = min(n_trials, _RECORDED_BASE_TRIALS) if recorded else 1
         marks = ", ".join("?" * len(SAMPLE_COLUMNS))
-        con.executemany(
-            f"INSERT INTO samples ({', '.join(SAMPLE_COLUMNS)}) VALUES ({marks})",
-            list(zip(*lists, strict=True)),
-        )
-        con.commit()
-        have = m
+        have = 0
+        for b in range(base):
+            m_b = min(m, rows - have)
+            if m_b <= 0:
+                break
+            if recorded:
+                cols = _recorded_trial_columns(m_b, seed + b)
+            else:
+                cols = _base_trial_columns(m_b, seed)
+            cols["trial_id"] = np.full(m_b, b + 1, dtype=np.int64)
+            lists = []
+            for name in SAMPLE_COLUMNS:
+                a = np.asarray(cols[name])
+                if a.dtype == np.float64:
+                    lists.append([x if math.isfinite(x) else None for x in a.tolist()])
+                else:
+                    lists.append(a.tolist())
+            con.executemany(
+                f"INSERT INTO samples ({', '.join(SAMPLE_COLUMNS)}) VALUES ({marks})",
+                list(zip(*lists, strict=True)),
+            )
+            con.commit()
+            have += m_b
         rest = ", ".join(SAMPLE_COLUMNS[1:])
         while have < rows:
             take = min(have, rows - have)

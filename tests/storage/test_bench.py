@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import sqlite3
 
+import numpy as np
+
 from backend.export.bench import bench_export
 from backend.storage.bench import bench_writer, make_sample_db
 
@@ -20,6 +22,33 @@ def test_make_sample_db_builds_realistic_rows(tmp_path):
         ).fetchone()[0]
     assert (n, trials, orphans) == (40_000, 3, 0)
     assert 0.05 * n < nulls < 0.15 * n and ages == 30
+
+
+def test_recorded_sample_db_looks_like_the_twins_trials(tmp_path):
+    # What the Parquet bench measures on: smooth 500 Hz TCP paths, alpha mostly
+    # constant, the flags mostly false, and distinct trials (no codec sees a copy
+    # within a row group).
+    make_sample_db(tmp_path / "r.db", 60_000, recorded=True)
+    with sqlite3.connect(tmp_path / "r.db") as con:
+        rows = con.execute(
+            "SELECT trial_id, t, p_tcp_x, p_tcp_y, p_tcp_z, alpha, stale_input, speed_limited, "
+            "estop, grasp_button FROM samples ORDER BY trial_id, tick"
+        ).fetchall()
+    a = np.array([r[:6] for r in rows], dtype=float)
+    flags = np.array([r[6:] for r in rows], dtype=bool)
+    assert len(rows) == 60_000
+    trials = np.unique(a[:, 0])
+    assert len(trials) == 4
+    first = [a[a[:, 0] == trial] for trial in trials]
+    assert all(len(f) == 15_000 for f in first)
+    # smooth: no TCP step between ticks above 0.1 m/s * 2 ms (plus margin)
+    for f in first:
+        step = np.linalg.norm(np.diff(f[:, 2:5], axis=0), axis=1)
+        assert step.max() < 1e-3
+        # alpha constant but for a few dial steps
+        assert np.count_nonzero(np.diff(f[:, 5])) <= 2
+    assert not np.array_equal(first[0][:, 2:5], first[1][:, 2:5]), "trials are copies"
+    assert flags.mean() < 0.01
 
 
 def test_bench_export_compares_with_the_sqlite_cli(tmp_path):
