@@ -326,8 +326,10 @@ def _cmd_export(args: argparse.Namespace) -> int:
     settings = _settings(data_dir=args.data_dir)
     store = DatabaseTrialStore.open(settings.resolved_database_url, writer=False)
     try:
-        counts = store.export(
-            args.out, progress=lambda msg: print(msg, flush=True), fmt=args.format
+        from backend.export import export_store  # noqa: PLC0415
+
+        counts = export_store(
+            store, args.out, progress=lambda msg: print(msg, flush=True), fmt=args.format
         )
     finally:
         store.close()
@@ -385,7 +387,7 @@ def _cmd_bench_analyze(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench_export(args: argparse.Namespace) -> int:
-    from backend.storage.bench import bench_export, bench_export_parquet  # noqa: PLC0415
+    from backend.export.bench import bench_export, bench_export_parquet  # noqa: PLC0415
 
     if args.format == "parquet":
         figures = bench_export_parquet(
@@ -576,7 +578,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--format",
         choices=("csv", "parquet"),
         default="csv",
-        help="csv: against sqlite3's CLI; parquet: size and time against our CSV",
+        help=(
+            "csv: against sqlite3's CLI, on noisy random doubles; parquet: size and time "
+            "against our CSV, on samples shaped like the twin's recordings (smooth TCP "
+            "paths at 500 Hz, alpha mostly constant, flags mostly false)"
+        ),
     )
     bexp.add_argument("--json", action="store_true", help="last stdout line: one JSON object")
     bexp.set_defaults(func=_cmd_bench_export)

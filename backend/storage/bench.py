@@ -1,4 +1,4 @@
-"""Benchmarks of the storage layer: CSV export against the sqlite3 CLI, and the writer's rate.
+"""Benchmarks of the storage layer: the writer's rate, and the sample database for the export.
 
 Each returns a plain dict of figures; nothing here asserts on time (absolute
 timings on a shared machine are noise). The comparison that matters is the
@@ -20,7 +20,6 @@ import os
 import resource
 import shutil
 import sqlite3
-import subprocess
 import tempfile
 import threading
 import time
@@ -34,7 +33,6 @@ from sqlalchemy import delete
 from backend.control.sample import Sample
 from backend.stats import percentiles
 from backend.storage.db import make_engine, upgrade
-from backend.storage.export import export_study
 from backend.storage.models import SAMPLE_COLUMNS, Trial
 from backend.storage.repository import Repository
 from backend.storage.writer import InsertMethod, SampleWriter
@@ -90,14 +88,109 @@ def _base_trial_columns(m: int, seed: int) -> dict[str, np.ndarray]:
     return cols
 
 
+def _min_jerk(s: np.ndarray) -> np.ndarray:
+    """The minimum-jerk profile 10 s^3 - 15 s^4 + 6 s^5 of ``s`` in [0, 1] (0 to 1)."""
+    s = np.clip(s, 0.0, 1.0)
+    return s**3 * (10 - 15 * s + 6 * s**2)
+
+
+def _recorded_trial_columns(m: int, seed: int) -> dict[str, np.ndarray]:
+    """``m`` ticks of one trial shaped like the twin's recordings, one array per column.
+
+    What the twin and the scripted participant write at 500 Hz: the TCP follows a
+    smooth (minimum-jerk) path from home to a seeded goal, then the robot's own grasp
+    (5 cm down, close, lift); the joystick holds gamepad-quantised values for a few
+    hundred ms at a time and is released for the grasp; α stays at 0.5 but for a
+    couple of dial steps; the orientation barely changes; the safety flags are false
+    but for a stale input in the first ticks. Doubles are full precision (no rounding).
+    """
+    rng = np.random.default_rng(seed)
+    k = np.arange(m)
+    t = k * 0.002
+    cols: dict[str, np.ndarray] = {"tick": k, "t": t}
+    reach = int(m * 0.7)  # the participant's reach; then the grasp
+    goal = np.array([0.45, 0.0, 0.05]) + rng.uniform(-0.15, 0.15, 3) * (1, 1, 0.2)
+    home = np.array([0.30, 0.0, 0.30])
+    s = _min_jerk(k / max(reach, 1))
+    p = home[None, :] + s[:, None] * (goal - home)[None, :]
+    g = np.clip((k - reach) / max(m - reach, 1), 0.0, 1.0)
+    p[:, 2] += -0.05 * _min_jerk(g / 0.3) + 0.15 * _min_jerk((g - 0.6) / 0.4)
+    v = np.gradient(p, 0.002, axis=0)
+    for j, ax in enumerate("xyz"):
+        cols[f"p_tcp_{ax}"] = p[:, j]
+        cols[f"v_measured_{ax}"] = v[:, j]
+        cols[f"v_sent_{ax}"] = np.concatenate([v[1:, j], v[-1:, j]])
+    # the joystick: a new quantised reading every 100-400 ms while reaching, then released
+    joy = np.zeros((m, 3))
+    i = 0
+    while i < reach:
+        n = int(rng.integers(50, 200))
+        direction = (goal - p[i])[:2]
+        direction = direction / max(float(np.linalg.norm(direction)), 1e-9)
+        raw = np.round(np.array([direction[0], direction[1], 0.0]) * 32767 * rng.uniform(0.4, 1))
+        joy[i : min(i + n, reach)] = raw / 32767
+        i += n
+    alpha = np.full(m, 0.5)
+    for step in sorted(rng.integers(0, reach, 2)):
+        alpha[step:] = np.round(alpha[step] + rng.choice([-0.05, 0.05]), 2)
+    cols["alpha"] = alpha
+    for j, c in enumerate(("joy_x", "joy_y", "joy_twist")):
+        cols[c] = joy[:, j]
+    a_user = 0.1 * np.stack([joy[:, 0], joy[:, 1], np.zeros(m)], axis=1)
+    a_robot = np.where((k < reach)[:, None], v, 0.0)
+    a_out = alpha[:, None] * a_robot + (1 - alpha[:, None]) * a_user
+    for name, a in (("a_user", a_user), ("a_robot", a_robot), ("a_out", a_out)):
+        for j, ax in enumerate("xyz"):
+            cols[f"{name}_{ax}"] = a[:, j]
+    cols["grasp_button"] = (k >= reach) & (k < reach + 25)
+    cols["input_age"] = np.where(k < 5, np.inf, (t % (1 / 60)) + 0.0004)
+    nu, nr = np.linalg.norm(a_user, axis=1), np.linalg.norm(a_robot, axis=1)
+    cos = np.einsum("ij,ij->i", a_user, a_robot) / np.maximum(nu * nr, 1e-12)
+    cols["theta_d"] = np.where((nu > 1e-9) & (nr > 1e-9), np.arccos(np.clip(cos, -1, 1)), np.nan)
+    yaw = 0.05 * s
+    # gripper pointing down, turning slowly about z: q_z(yaw) * (0, 1, 0, 0)
+    quat = (0.0 * yaw, np.cos(yaw / 2), np.sin(yaw / 2), 0.0 * yaw)
+    for j, ax in enumerate("wxyz"):
+        cols[f"quat_tcp_{ax}"] = quat[j]
+    q_home = rng.uniform(-1, 1, 7)
+    q_goal = q_home + rng.uniform(-0.6, 0.6, 7)
+    for j in range(1, 8):
+        q = q_home[j - 1] + s * (q_goal - q_home)[j - 1]
+        cols[f"q{j}"] = q
+        cols[f"dq{j}"] = np.gradient(q, 0.002)
+    cols["gripper_opening"] = 0.085 - 0.035 * _min_jerk((g - 0.3) / 0.2)
+    phase = np.full(m, "idle", dtype=object)
+    phase[(g > 0) & (g < 0.3)] = "approach"
+    phase[(g >= 0.3) & (g < 0.6)] = "close"
+    phase[(g >= 0.6) & (g < 1.0)] = "lift"
+    phase[g >= 1.0] = "succeeded"
+    cols["grasp_phase"] = phase
+    cols["before_start"] = np.zeros(m, dtype=bool)
+    for c in ("speed_limited", "workspace_limited", "goal_limited", "estop"):
+        cols[c] = np.zeros(m, dtype=bool)
+    cols["stale_input"] = k < 5
+    return cols
+
+
+#: Distinct generated trials in a ``recorded`` sample database (then copied): more ticks
+#: than a Parquet row group (65 536) apart, so no codec sees a trial repeated.
+_RECORDED_BASE_TRIALS = 8
+
+
 def make_sample_db(
     path: str | os.PathLike[str],
     rows: int,
     *,
     seed: int = 0,
+    recorded: bool = False,
     progress: Progress | None = None,
 ) -> float:
-    """Create (replacing) an SQLite database at ``path`` with ``rows`` samples; seconds taken."""
+    """Create (replacing) an SQLite database at ``path`` with ``rows`` samples; seconds taken.
+
+    ``recorded=False``: one trial of noisy full-precision doubles (``_base_trial_columns``),
+    copied; ``recorded=True``: ``_RECORDED_BASE_TRIALS`` distinct trials shaped like the
+    twin's recordings (``_recorded_trial_columns``), copied.
+    """
     t0 = time.perf_counter()
     path = os.fspath(path)
     for suffix in ("", "-wal", "-shm"):
@@ -115,22 +208,31 @@ def make_sample_db(
             [(i + 1,) for i in range(n_trials)],
         )
         m = min(rows, TICKS_PER_TRIAL)
-        cols = _base_trial_columns(m, seed)
-        cols["trial_id"] = np.ones(m, dtype=np.int64)
-        lists = []
-        for name in SAMPLE_COLUMNS:
-            a = cols[name]
-            if a.dtype == np.float64:
-                lists.append([x if math.isfinite(x) else None for x in a.tolist()])
-            else:
-                lists.append(a.tolist())
+        base = min(n_trials, _RECORDED_BASE_TRIALS) if recorded else 1
         marks = ", ".join("?" * len(SAMPLE_COLUMNS))
-        con.executemany(
-            f"INSERT INTO samples ({', '.join(SAMPLE_COLUMNS)}) VALUES ({marks})",
-            list(zip(*lists, strict=True)),
-        )
-        con.commit()
-        have = m
+        have = 0
+        for b in range(base):
+            m_b = min(m, rows - have)
+            if m_b <= 0:
+                break
+            if recorded:
+                cols = _recorded_trial_columns(m_b, seed + b)
+            else:
+                cols = _base_trial_columns(m_b, seed)
+            cols["trial_id"] = np.full(m_b, b + 1, dtype=np.int64)
+            lists = []
+            for name in SAMPLE_COLUMNS:
+                a = np.asarray(cols[name])
+                if a.dtype == np.float64:
+                    lists.append([x if math.isfinite(x) else None for x in a.tolist()])
+                else:
+                    lists.append(a.tolist())
+            con.executemany(
+                f"INSERT INTO samples ({', '.join(SAMPLE_COLUMNS)}) VALUES ({marks})",
+                list(zip(*lists, strict=True)),
+            )
+            con.commit()
+            have += m_b
         rest = ", ".join(SAMPLE_COLUMNS[1:])
         while have < rows:
             take = min(have, rows - have)
@@ -182,208 +284,6 @@ class _RssSampler:
 
 def _drop_file(path: Path) -> None:
     path.unlink(missing_ok=True)
-
-
-def bench_export(
-    rows: int = 10_000_000,
-    *,
-    workdir: str | os.PathLike[str] | None = None,
-    db_path: str | os.PathLike[str] | None = None,
-    workers: int = 2,
-    block_rows: int = 16_384,
-    cli: str = "sqlite3",
-    repeat: int = 1,
-    keep: bool = False,
-    progress: Progress | None = None,
-) -> dict[str, Any]:
-    """Export ``rows`` samples with our exporter and with the sqlite3 CLI; figures.
-
-    Builds the database in ``workdir`` (default: a new temporary folder),
-    unless ``db_path`` names one already built by ``make_sample_db`` (then
-    ``rows`` is read from it). Each of ``repeat`` rounds runs the CLI, then our
-    ``export_study``, writing to the same folder and deleting the output after;
-    the best time of each is compared. ``ratio`` = cli_s / ours_s (> 1: ours is
-    faster). ``peak_rss_mb`` is our process's peak resident memory during our
-    export, ``rss_growth_mb`` its growth over the start of the export.
-    """
-    if shutil.which(cli) is None:
-        raise FileNotFoundError(f"the sqlite3 CLI {cli!r} is not on PATH")
-    made_dir = workdir is None
-    base = Path(tempfile.mkdtemp(prefix="soalab-bench-") if workdir is None else workdir)
-    base.mkdir(parents=True, exist_ok=True)
-    figures: dict[str, Any] = {}
-    try:
-        if db_path is None:
-            db = base / "bench.db"
-            _say(progress, f"generating {rows:,} samples in {db} ...")
-            figures["generate_s"] = make_sample_db(db, rows, progress=progress)
-        else:
-            db = Path(db_path)
-            figures["generate_s"] = None
-        with sqlite3.connect(db) as con:
-            rows = int(con.execute("SELECT count(*) FROM samples").fetchone()[0])
-        figures["rows"] = rows
-        figures["db_mb"] = db.stat().st_size / 1e6
-        with open(db, "rb") as f:  # warm the page cache, so neither side pays for the first read
-            while f.read(1 << 24):
-                pass
-        cli_version = subprocess.run(
-            [cli, "--version"], capture_output=True, text=True, check=True
-        ).stdout.split()[0]
-        # Load the export's libraries now, so the RSS growth measured is the export's buffers.
-        import adbc_driver_sqlite.dbapi  # noqa: F401, PLC0415
-        import pyarrow.csv  # type: ignore[import-untyped]  # noqa: F401, PLC0415
-
-        cli_times: list[float] = []
-        our_times: list[float] = []
-        peak = growth = 0.0
-        out_dir = base / "export"
-        cli_out = base / "cli.csv"
-        engine = make_engine(f"sqlite:///{db}")
-        try:
-            for i in range(repeat):
-                _say(progress, f"round {i + 1}/{repeat}: sqlite3 CLI ...")
-                t0 = time.perf_counter()
-                with open(cli_out, "wb") as f:
-                    subprocess.run(
-                        [cli, "-csv", "-header", str(db), "select * from samples"],
-                        stdout=f,
-                        check=True,
-                    )
-                cli_times.append(time.perf_counter() - t0)
-                figures["cli_out_mb"] = cli_out.stat().st_size / 1e6
-                _drop_file(cli_out)
-                _say(progress, f"  sqlite3 CLI: {cli_times[-1]:.2f} s; ours ...")
-                with _RssSampler() as rss:
-                    t0 = time.perf_counter()
-                    result = export_study(
-                        engine, out_dir, workers=workers, block_rows=block_rows, progress=progress
-                    )
-                    our_times.append(time.perf_counter() - t0)
-                peak = max(peak, rss.peak_bytes / 1e6)
-                growth = max(growth, (rss.peak_bytes - rss.start_bytes) / 1e6)
-                if result.rows["samples.csv"] != rows:
-                    raise RuntimeError(
-                        f"exported {result.rows['samples.csv']} samples of {rows}"
-                    )  # pragma: no cover
-                figures["out_mb"] = (out_dir / "samples.csv").stat().st_size / 1e6
-                shutil.rmtree(out_dir)
-                _say(progress, f"  ours: {our_times[-1]:.2f} s")
-        finally:
-            engine.dispose()
-        ours = min(our_times)
-        cli_s = min(cli_times)
-        figures.update(
-            {
-                "cli": f"{cli} {cli_version}",
-                "cli_s": cli_s,
-                "ours_s": ours,
-                "ratio": cli_s / ours,
-                "rows_per_s": rows / ours,
-                "out_mb_per_s": figures["out_mb"] / ours,
-                "peak_rss_mb": peak,
-                "rss_growth_mb": growth,
-                "workers": workers,
-                "block_rows": block_rows,
-                "cli_runs_s": cli_times,
-                "our_runs_s": our_times,
-            }
-        )
-        return figures
-    finally:
-        if not keep:
-            if made_dir:
-                shutil.rmtree(base, ignore_errors=True)
-            elif db_path is None:
-                for suffix in ("", "-wal", "-shm"):
-                    Path(str(base / "bench.db") + suffix).unlink(missing_ok=True)
-
-
-def bench_export_parquet(
-    rows: int = 10_000_000,
-    *,
-    db_path: str | os.PathLike[str] | None = None,
-    workers: int = 2,
-    repeat: int = 1,
-    progress: Progress | None = None,
-) -> dict[str, Any]:
-    """Export ``rows`` samples as CSV and as Parquet (``export_study_parquet``); figures.
-
-    Builds the database in a temporary folder unless ``db_path`` names one made
-    by ``make_sample_db``. Each of ``repeat`` rounds writes the CSV export, then
-    the Parquet export; the best time of each is compared. ``size_ratio`` =
-    samples.csv / samples.parquet bytes (> 1: Parquet is smaller), ``time_ratio``
-    = CSV s / Parquet s (> 1: Parquet is faster). ``parquet_peak_rss_mb`` and
-    ``parquet_rss_growth_mb`` are this process's resident memory during the
-    Parquet export.
-    """
-    from backend.storage.export_parquet import export_study_parquet  # noqa: PLC0415
-
-    base = Path(tempfile.mkdtemp(prefix="soalab-bench-parquet-"))
-    figures: dict[str, Any] = {}
-    try:
-        if db_path is None:
-            db = base / "bench.db"
-            _say(progress, f"generating {rows:,} samples in {db} ...")
-            figures["generate_s"] = make_sample_db(db, rows, progress=progress)
-        else:
-            db = Path(db_path)
-        with sqlite3.connect(db) as con:
-            rows = int(con.execute("SELECT count(*) FROM samples").fetchone()[0])
-        figures["rows"] = rows
-        with open(db, "rb") as f:  # warm the page cache for both
-            while f.read(1 << 24):
-                pass
-        import adbc_driver_sqlite.dbapi  # noqa: F401, PLC0415
-        import pyarrow.parquet  # type: ignore[import-untyped]  # noqa: F401, PLC0415
-
-        csv_times: list[float] = []
-        pq_times: list[float] = []
-        peak = growth = 0.0
-        engine = make_engine(f"sqlite:///{db}")
-        try:
-            for i in range(repeat):
-                out = base / "csv"
-                _say(progress, f"round {i + 1}/{repeat}: CSV ...")
-                t0 = time.perf_counter()
-                export_study(engine, out, workers=workers)
-                csv_times.append(time.perf_counter() - t0)
-                figures["csv_mb"] = (out / "samples.csv").stat().st_size / 1e6
-                shutil.rmtree(out)
-                _say(progress, f"  CSV: {csv_times[-1]:.2f} s; Parquet ...")
-                out = base / "parquet"
-                with _RssSampler() as rss:
-                    t0 = time.perf_counter()
-                    result = export_study_parquet(engine, out, workers=workers)
-                    pq_times.append(time.perf_counter() - t0)
-                peak = max(peak, rss.peak_bytes / 1e6)
-                growth = max(growth, (rss.peak_bytes - rss.start_bytes) / 1e6)
-                if result.rows["samples.parquet"] != rows:  # pragma: no cover
-                    raise RuntimeError(f"exported {result.rows['samples.parquet']} of {rows}")
-                figures["parquet_mb"] = (out / "samples.parquet").stat().st_size / 1e6
-                shutil.rmtree(out)
-                _say(progress, f"  Parquet: {pq_times[-1]:.2f} s")
-        finally:
-            engine.dispose()
-        figures.update(
-            {
-                "csv_s": min(csv_times),
-                "parquet_s": min(pq_times),
-                "size_ratio": figures["csv_mb"] / figures["parquet_mb"],
-                "time_ratio": min(csv_times) / min(pq_times),
-                "parquet_peak_rss_mb": peak,
-                "parquet_rss_growth_mb": growth,
-                "workers": workers,
-                "csv_runs_s": csv_times,
-                "parquet_runs_s": pq_times,
-            }
-        )
-        return figures
-    finally:
-        shutil.rmtree(base, ignore_errors=True)
-
-
-# -- writer ------------------------------------------------------------------------------
 
 
 class _SampleFactory:
