@@ -51,6 +51,28 @@ limit the speed allowed *into* the limit ramps down linearly from the full cap a
 ``q_ref`` does not come closer than ``limit_margin`` to a limit of the model through
 the command.
 
+The Cartesian hold (why): ``q_ref`` alone holds the pose only weakly (2 mrad), so in
+contact the arm was pushed along directions it was told to keep still: a failed
+grasp's closed gripper pressed on the table slid out through the box's +x face at
+13 mm/s while the box rule commanded nothing in +x, and coasted for up to 274 ms
+after a stale stop. So the TCP position is held too: ``p_ref`` (m, base frame)
+integrates the TCP's expected motion under the command (the same first-order model),
+stays within ``position_windup_m`` of the measured TCP on each axis (Cartesian
+anti-windup) and inside the workspace box, and the linear error becomes
+
+    w   = k_pos * (p_ref - p),  |w| <= c = max(|v_ee_base|, hold_speed_m_s)
+    e_lin = s_v * v_ee_base + w, s_v in [0, 1] the largest with |e_lin| <= c
+
+The hold has priority over the command, and the total never exceeds ``c`` (the
+loop's ``v_max``), so no command-induced overshoot returns. An axis whose ``p_ref``
+is at its windup bound in the command's direction is blocked (the arm is pressed on
+an obstacle): that axis's command is dropped and only the hold presses
+(``k_pos * position_windup_m``, 40 mm/s of velocity error), so pushing into the
+table does not build a force the contact turns into motion along the other axes.
+Pushed out of the box, ``p_ref`` stays inside and the hold pulls the TCP back. In
+free space ``p_ref`` tracks the arm to a fraction of a millimetre and the hold does
+nothing.
+
 The controller allocates its work arrays once; a step costs about 25 us (about
 21 us for the earlier position-target servo).
 """
@@ -96,7 +118,11 @@ class ControllerConfig:
     response (s). ``hold_time_constant_s``: time constant of the correction towards
     the held target (s; at least 4 x the servo's for a response without overshoot).
     ``hold_speed_m_s``: TCP speed the correction may reach when the command is slower
-    (m/s).
+    (m/s); it also caps the Cartesian hold (below). ``position_gain_per_s``: gain of
+    the Cartesian hold, the feedback of the TCP position error to the held TCP
+    reference ``p_ref`` (1/s). ``position_windup_m``: how far ``p_ref`` may be from the
+    measured TCP on each axis (m). ``workspace_lo_m`` / ``workspace_hi_m``: the box
+    ``p_ref`` is kept in (m, base frame; None: unbounded).
     """
 
     speed_caps_rad_s: tuple[float, ...] = GEN3_SPEED_CAPS_RAD_S
@@ -113,6 +139,10 @@ class ControllerConfig:
     servo_time_constant_s: float = 0.008
     hold_time_constant_s: float = 0.04
     hold_speed_m_s: float = 0.1
+    position_gain_per_s: float = 40.0
+    position_windup_m: float = 0.001
+    workspace_lo_m: tuple[float, float, float] | None = None
+    workspace_hi_m: tuple[float, float, float] | None = None
 
 
 class CartesianVelocityController:
@@ -160,6 +190,22 @@ class CartesianVelocityController:
         self._c_err: FloatArray = kv * model.opt.timestep / (tau * kp)
         self._c_merr: FloatArray = 1.0 / (tau * kp)
         self._inv_hold = 1.0 / cfg.hold_time_constant_s
+        self._k_pos = float(cfg.position_gain_per_s)
+        self._r_pos = float(cfg.position_windup_m)
+        if not (self._k_pos >= 0.0 and self._r_pos >= 0.0):
+            raise ValueError("position_gain_per_s and position_windup_m must be >= 0")
+        lo = cfg.workspace_lo_m or (-math.inf,) * 3
+        hi = cfg.workspace_hi_m or (math.inf,) * 3
+        if len(lo) != 3 or len(hi) != 3 or not all(a < b for a, b in zip(lo, hi, strict=True)):
+            raise ValueError(f"workspace box must be 3 lo < hi values, got {lo}, {hi}")
+        self._box_lo = [float(v) for v in lo]
+        self._box_hi = [float(v) for v in hi]
+        #: Held TCP reference position (m, base frame, (3,)): see the module docstring.
+        self.p_ref: FloatArray = np.zeros(3)
+        #: The TCP velocity command after the acceleration limit (m/s, base frame, (3,))
+        #: and the TCP's expected velocity under it alone (first-order model, m/s).
+        self._u_tcp = [0.0, 0.0, 0.0]
+        self._v_tcp_model = [0.0, 0.0, 0.0]
         self._hold_speed2 = cfg.hold_speed_m_s**2
 
         limited = model.jnt_limited[jids].astype(bool)
@@ -233,6 +279,9 @@ class CartesianVelocityController:
         mujoco.mju_mat2Quat(self.quat_ref, data.site_xmat[self._site_id])
         self.qdot[:] = 0.0
         self._v_model[:] = data.qvel[:7]
+        self.p_ref[:] = data.site_xpos[self._site_id]
+        self._u_tcp = [0.0, 0.0, 0.0]
+        self._v_tcp_model = [0.0, 0.0, 0.0]
         self.v_commanded[:] = 0.0
         self.last_scale = 1.0
         data.ctrl[:7] = self.q_ref
@@ -286,8 +335,44 @@ class CartesianVelocityController:
         mujoco.mju_quat2Vel(self._rot_err, self._quat_err, 1.0)
         e = self._e
         e_lin = self._e_lin
-        e_lin[:] = v_ee_base
         np.multiply(self._rot_err, cfg.rotation_gain_per_s, out=self._e_rot)
+        # The Cartesian hold: w = k_pos * (p_ref - p), capped at c = max(|v|,
+        # hold_speed_m_s), has priority; the command is scaled by s_v in [0, 1] so that
+        # |s_v v + w| <= c. An axis on which p_ref is at its windup bound in the
+        # command's direction is blocked (pressed on the table): its command is dropped
+        # and only the hold presses, so pushing into an obstacle cannot build a force
+        # that the contact turns into motion along other axes.
+        px, py, pz = data.site_xpos[sid].tolist()
+        pr = self.p_ref
+        rx, ry, rz = pr.tolist()
+        kp_ = self._k_pos
+        wx, wy, wz = kp_ * (rx - px), kp_ * (ry - py), kp_ * (rz - pz)
+        vx, vy, vz = (float(c) for c in v_ee_base)
+        speed = math.sqrt(vx * vx + vy * vy + vz * vz)
+        c2 = max(speed * speed, self._hold_speed2)
+        kr = 0.999 * kp_ * self._r_pos
+        if kr > 0.0:
+            if (vx > 0.0 and wx >= kr) or (vx < 0.0 and wx <= -kr):
+                vx = 0.0
+            if (vy > 0.0 and wy >= kr) or (vy < 0.0 and wy <= -kr):
+                vy = 0.0
+            if (vz > 0.0 and wz >= kr) or (vz < 0.0 and wz <= -kr):
+                vz = 0.0
+        ww = wx * wx + wy * wy + wz * wz
+        if ww > c2:
+            f = math.sqrt(c2 / ww)
+            wx, wy, wz, ww = wx * f, wy * f, wz * f, c2
+        s_v = 1.0
+        uu = vx * vx + vy * vy + vz * vz
+        if uu > 0.0:
+            uw = vx * wx + vy * wy + vz * wz
+            if uu + 2.0 * uw + ww > c2:  # the largest s_v in [0, 1] that fits
+                s_v = (-uw + math.sqrt(max(0.0, uw * uw - uu * (ww - c2)))) / uu
+                s_v = min(1.0, max(0.0, s_v))
+        vx, vy, vz = s_v * vx, s_v * vy, s_v * vz
+        e_lin[0] = vx + wx
+        e_lin[1] = vy + wy
+        e_lin[2] = vz + wz
 
         # A = J J^T + lambda^2 I, Cholesky-factored in place; more damping near singularities.
         mujoco.mj_jacSite(model, data, self._jacp, self._jacr, sid)
@@ -307,8 +392,6 @@ class CartesianVelocityController:
             mujoco.mju_cholFactor(A, 0.0)
 
         # Null-space posture term, proportional to the commanded speed.
-        ex, ey, ez = e_lin.tolist()
-        speed = math.sqrt(ex * ex + ey * ey + ez * ez)
         k_null = cfg.nullspace_gain_per_s * min(1.0, speed / cfg.nominal_speed_m_s)
         if k_null > 0.0:
             qn = self._qn
@@ -353,6 +436,11 @@ class CartesianVelocityController:
                 scale *= s2
         self.last_scale = scale
         qdot = prev  # == self.qdot, the command of this step
+        # The TCP command after the acceleration limit (the same blend as qdot's).
+        u = self._u_tcp
+        sa = scale * a
+        b = 1.0 - a
+        u[0], u[1], u[2] = b * u[0] + sa * vx, b * u[1] + sa * vy, b * u[2] + sa * vz
 
         # The servo. Correction towards the held target q_ref (where the arm should be if
         # nothing but the command acted on it): corr = (q_ref - q) / T_hold, scaled by
@@ -409,6 +497,22 @@ class CartesianVelocityController:
         np.maximum(dq_ref, -w, out=dq_ref)
         np.minimum(dq_ref, w, out=dq_ref)
         np.add(qm, dq_ref, out=q)
+
+        # The held TCP reference follows the TCP's expected motion under the command
+        # alone (the same first-order response), stays within position_windup_m of the
+        # measured TCP on each axis (Cartesian anti-windup: blocked, the arm is not
+        # pressed harder and harder) and inside the box: pushed out of it, the hold
+        # pulls the TCP back in.
+        vt = self._v_tcp_model
+        lo, hi, r = self._box_lo, self._box_hi, self._r_pos
+        ref = [rx, ry, rz]
+        meas = (px, py, pz)
+        for i in range(3):
+            vt[i] += k * (u[i] - vt[i])
+            x = ref[i] + dt * vt[i]
+            x = min(meas[i] + r, max(meas[i] - r, x))
+            ref[i] = min(hi[i], max(lo[i], x))
+        pr[0], pr[1], pr[2] = ref
         np.multiply(v_ee_base, scale, out=self.v_commanded)
         return self.v_commanded
 

@@ -16,6 +16,7 @@ ctrl) followed by ``mj_step1`` (positions and velocities of the next state).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from dataclasses import dataclass
@@ -162,7 +163,14 @@ class Twin:
         if not timestep > 0.0:
             raise ValueError(f"timestep must be positive, got {timestep!r}")
         self.timestep = float(timestep)
-        self.controller_config = controller_config or ControllerConfig()
+        cc = controller_config or ControllerConfig()
+        if cc.workspace_lo_m is None and cc.workspace_hi_m is None:
+            # The Cartesian hold keeps its reference inside the study's safety box.
+            lo, hi = tasks.WORKSPACE_MIN.tolist(), tasks.WORKSPACE_MAX.tolist()
+            cc = dataclasses.replace(
+                cc, workspace_lo_m=(lo[0], lo[1], lo[2]), workspace_hi_m=(hi[0], hi[1], hi[2])
+            )
+        self.controller_config = cc
         self.grasp_config = grasp_config or GraspConfig()
         self._scenes: dict[str, _Scene] = {
             t: _make_scene(scene.build_model(t, timestep=self.timestep), self.controller_config)
