@@ -170,6 +170,7 @@ class CartesianVelocityController:
         n = len(joints)
         if n != 7 or len(actuators) != n or len(cfg.speed_caps_rad_s) != n:
             raise ValueError("expected 7 arm joints, 7 actuators and 7 speed caps")
+        self._model = model
         self._site_id = int(model.site(site).id)
         jids = [int(model.joint(j).id) for j in joints]
         qpos_adr = [int(model.jnt_qposadr[j]) for j in jids]
@@ -280,8 +281,11 @@ class CartesianVelocityController:
         self.qdot[:] = 0.0
         self._v_model[:] = data.qvel[:7]
         self.p_ref[:] = data.site_xpos[self._site_id]
+        # The TCP's current velocity (m/s, base frame): the hold's model starts from it.
+        mujoco.mj_jacSite(self._model, data, self._jacp, self._jacr, self._site_id)
+        v_tcp = (self._Jp @ data.qvel[:7]).tolist()
         self._u_tcp = [0.0, 0.0, 0.0]
-        self._v_tcp_model = [0.0, 0.0, 0.0]
+        self._v_tcp_model = v_tcp
         self.v_commanded[:] = 0.0
         self.last_scale = 1.0
         data.ctrl[:7] = self.q_ref
