@@ -58,7 +58,8 @@ grasp's closed gripper pressed on the table slid out through the box's +x face a
 after a stale stop. So the TCP position is held too: ``p_ref`` (m, base frame)
 integrates the TCP's expected motion under the command (the same first-order model),
 stays within ``position_windup_m`` of the measured TCP on each axis (Cartesian
-anti-windup) and inside the workspace box, and the linear error becomes
+anti-windup) and, on each axis not commanded outwards, goes no further out of the
+workspace box than it was, and the linear error becomes
 
     w   = k_pos * (p_ref - p),  |w| <= c = max(|v_ee_base|, hold_speed_m_s)
     e_lin = s_v * v_ee_base + w, s_v in [0, 1] the largest with |e_lin| <= c
@@ -69,7 +70,8 @@ is at its windup bound in the command's direction is blocked (the arm is pressed
 an obstacle): that axis's command is dropped and only the hold presses
 (``k_pos * position_windup_m``, 40 mm/s of velocity error), so pushing into the
 table does not build a force the contact turns into motion along the other axes.
-Pushed out of the box, ``p_ref`` stays inside and the hold pulls the TCP back. In
+Pushed out of the box, ``p_ref`` stays where it was and the hold pulls the TCP back
+(a TCP told to leave the box, as the loop's box rule never does, still can). In
 free space ``p_ref`` tracks the arm to a fraction of a millimetre and the hold does
 nothing.
 
@@ -515,7 +517,14 @@ class CartesianVelocityController:
             vt[i] += k * (u[i] - vt[i])
             x = ref[i] + dt * vt[i]
             x = min(meas[i] + r, max(meas[i] - r, x))
-            ref[i] = min(hi[i], max(lo[i], x))
+            # Not told outwards on this axis: the reference may not go further out of
+            # the box than it was (pushed out, the hold pulls the TCP back in; a TCP
+            # told to leave the box, as the loop never does, still can).
+            if u[i] <= 0.0:
+                x = min(x, max(hi[i], ref[i]))
+            if u[i] >= 0.0:
+                x = max(x, min(lo[i], ref[i]))
+            ref[i] = x
         pr[0], pr[1], pr[2] = ref
         np.multiply(v_ee_base, scale, out=self.v_commanded)
         return self.v_commanded
