@@ -417,38 +417,15 @@ def export_samples_sqlite(
     bounded by that, whatever the table size.
     """
     # Imported here: only the SQLite route needs them, and pyarrow takes a while to load.
-    import adbc_driver_sqlite.dbapi as adbc_sqlite  # noqa: PLC0415
     import pyarrow as pa  # type: ignore[import-untyped]  # noqa: PLC0415
     import pyarrow.csv as pacsv  # type: ignore[import-untyped]  # noqa: PLC0415
 
-    uri = f"file:{urllib.parse.quote(path)}?mode=ro"
     blocks = _sqlite_blocks(path, trial_ids, block_rows)
-    sql = _sqlite_block_sql()
     options = pacsv.WriteOptions(include_header=False, quoting_style="needed")
-    local = threading.local()
-    connections: list[Any] = []
-    lock = threading.Lock()
+    reader = SqliteBlockReader(path, block_rows)
 
     def work(block: tuple[int, int, int]) -> tuple[int, Any]:
-        con = getattr(local, "con", None)
-        if con is None:
-            con = adbc_sqlite.connect(uri, autocommit=True)
-            with lock:
-                connections.append(con)
-            # Without a busy timeout a reader fails at once on a transient lock (WAL
-            # recovery, a checkpoint by the last connection closing, a concurrent open).
-            with con.cursor() as init:
-                init.execute(f"PRAGMA busy_timeout = {_BUSY_TIMEOUT_MS}")
-                init.fetchall()
-            local.con = con
-        cur = con.cursor()
-        try:
-            cur.adbc_statement.set_options(**{"adbc.sqlite.query.batch_rows": str(block_rows + 1)})
-            cur.execute(sql, block)
-            table = cur.fetch_arrow_table()
-        finally:
-            cur.close()
-        table = table.slice(1)  # the witness row
+        table = reader.read(block)
         sink = pa.BufferOutputStream()
         if table.num_rows:
             pacsv.write_csv(table, sink, options)
@@ -467,9 +444,57 @@ def export_samples_sqlite(
                     progress(f"samples.csv: {n:,} rows")
                     next_report = time.perf_counter() + 2.0
     finally:
-        for con in connections:
-            con.close()
+        reader.close()
     return n
+
+
+class SqliteBlockReader:
+    """Blocks of a SQLite database file's samples as Arrow tables (ADBC), for a thread pool.
+
+    Each thread that calls :meth:`read` gets its own read-only connection, with a busy
+    timeout; ``read(block)`` takes one of ``_sqlite_blocks``' blocks and returns its rows
+    (the witness row dropped); :meth:`close` closes every connection opened.
+    """
+
+    def __init__(self, path: str, block_rows: int) -> None:
+        # Imported here: only the SQLite route needs it.
+        import adbc_driver_sqlite.dbapi as adbc_sqlite  # noqa: PLC0415
+
+        self._connect = adbc_sqlite.connect
+        self._uri = f"file:{urllib.parse.quote(path)}?mode=ro"
+        self._sql = _sqlite_block_sql()
+        self._batch_rows = str(block_rows + 1)
+        self._local = threading.local()
+        self._connections: list[Any] = []
+        self._lock = threading.Lock()
+
+    def read(self, block: tuple[int, int, int]) -> Any:
+        """The rows of ``block`` (an Arrow table), read on this thread's connection."""
+        con = getattr(self._local, "con", None)
+        if con is None:
+            con = self._connect(self._uri, autocommit=True)
+            with self._lock:
+                self._connections.append(con)
+            # Without a busy timeout a reader fails at once on a transient lock (WAL
+            # recovery, a checkpoint by the last connection closing, a concurrent open).
+            with con.cursor() as init:
+                init.execute(f"PRAGMA busy_timeout = {_BUSY_TIMEOUT_MS}")
+                init.fetchall()
+            self._local.con = con
+        cur = con.cursor()
+        try:
+            cur.adbc_statement.set_options(**{"adbc.sqlite.query.batch_rows": self._batch_rows})
+            cur.execute(self._sql, block)
+            return cur.fetch_arrow_table().slice(1)  # the witness row
+        finally:
+            cur.close()
+
+    def close(self) -> None:
+        """Close every connection the readers opened."""
+        with self._lock:
+            for con in self._connections:
+                con.close()
+            self._connections.clear()
 
 
 def _in_order(

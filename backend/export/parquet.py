@@ -37,8 +37,8 @@ from backend.export.codebook import CODEBOOK, CODEBOOK_VERSION, FILE_COLUMNS
 from backend.export.csv import (
     ExportResult,
     Progress,
+    SqliteBlockReader,
     _in_order,
-    _sqlite_block_sql,
     _sqlite_blocks,
     _sqlite_path,
 )
@@ -56,8 +56,6 @@ from backend.storage.models import Event, SampleRow, StudySession, SurveyRespons
 
 #: Parquet's compression codec for every column.
 COMPRESSION: Final = "zstd"
-#: How long an ADBC reader waits on a transient SQLite lock before failing (ms).
-_BUSY_TIMEOUT_MS: Final = 10_000
 
 
 def parquet_name(csv_name: str) -> str:
@@ -191,45 +189,16 @@ def _write_samples_sqlite(
     block_rows: int,
     in_flight_blocks: int,
 ) -> int:
-    import threading  # noqa: PLC0415
-    import urllib.parse  # noqa: PLC0415
-
-    import adbc_driver_sqlite.dbapi as adbc_sqlite  # noqa: PLC0415
-
-    uri = f"file:{urllib.parse.quote(db_path)}?mode=ro"
     blocks = _sqlite_blocks(db_path, trial_ids, block_rows)
-    sql = _sqlite_block_sql()
-    local = threading.local()
-    connections: list[Any] = []
-    lock = threading.Lock()
-
-    def read(block: tuple[int, int, int]) -> Any:
-        con = getattr(local, "con", None)
-        if con is None:
-            con = adbc_sqlite.connect(uri, autocommit=True)
-            with lock:
-                connections.append(con)
-            with con.cursor() as init:
-                init.execute(f"PRAGMA busy_timeout = {_BUSY_TIMEOUT_MS}")
-                init.fetchall()
-            local.con = con
-        cur = con.cursor()
-        try:
-            cur.adbc_statement.set_options(**{"adbc.sqlite.query.batch_rows": str(block_rows + 1)})
-            cur.execute(sql, block)
-            return cur.fetch_arrow_table().slice(1)  # the witness row
-        finally:
-            cur.close()
-
+    reader = SqliteBlockReader(db_path, block_rows)
     out = _TableWriter(path, "samples.csv", block_rows)
     try:
         with ThreadPoolExecutor(max(1, workers)) as pool:
-            for table in _in_order(pool, read, blocks, in_flight_blocks):
+            for table in _in_order(pool, reader.read, blocks, in_flight_blocks):
                 out.add_arrow(table)
     finally:
         n = out.close()
-        for con in connections:
-            con.close()
+        reader.close()
     return n
 
 
