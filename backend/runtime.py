@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Any
 from backend.config import InputName, Settings
 from backend.control.loop import LoopConfig, RealTimeClock
 from backend.control.service import ControlService, ServiceError
+from backend.inputs.hub import InputHub
 from backend.inputs.mappings import GamepadMappings
 from backend.robots.base import Robot
 from backend.robots.twin import TwinRobot
@@ -112,17 +113,23 @@ class Runtime:
             v_max=settings.v_max,
             input_timeout_s=settings.input_timeout_s,
         )
+        # A rehearsal's ticks are shorter than the clock's final spin: sleep only.
+        clock = (
+            RealTimeClock(speed=settings.rehearsal_speed, spin_s=0.0)
+            if settings.rehearsal_speed > 1.0
+            else RealTimeClock()
+        )
+        #: Where every participant input arrives (pages, server devices), on the loop's clock.
+        self.hub = InputHub(clock.now)
         self.service = ControlService(
             robot,
             self.store,
             config=config,
-            # A rehearsal's ticks are shorter than the clock's final spin: sleep only.
-            clock=RealTimeClock(speed=settings.rehearsal_speed, spin_s=0.0)
-            if settings.rehearsal_speed > 1.0
-            else RealTimeClock(),
+            clock=clock,
             settings_snapshot=settings.model_dump(mode="json"),
             rehearsal=settings.rehearsal,
             cpu_wakeup_latency_us=settings.cpu_wakeup_latency_us,
+            hub=self.hub,
         )
         #: Where the participant's input is read now (the panel may switch it).
         self.input: InputName = settings.input

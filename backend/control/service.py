@@ -16,6 +16,12 @@ be reset from here: a dial trial does not start until it reads within
 ``DIAL_START_TOLERANCE`` of the initial alpha, unless the experimenter
 overrides that (recorded in the trial's ``trial_start`` event).
 
+Where the trial stands (idle, armed, running, or under the e-stop) is a
+``backend.control.trial_state.TrialStateMachine``: a request its state does not
+allow is refused before anything changes. The input hub is handed in by the
+composition root (``backend.runtime``), which also gives it to the server's
+input devices; the blinding switch is ``set_blind``.
+
 Requests from other threads (the API, the view) never touch the robot
 directly: they are queued as intents and applied by the control thread at the
 start of its next tick. Storage work (creating and
@@ -39,6 +45,7 @@ from typing import Any, Literal, Protocol
 
 import numpy as np
 
+from backend.control.errors import DialNotAtStartError, ServiceError
 from backend.control.gc_watch import GcWatch
 from backend.control.loop import (
     Clock,
@@ -49,6 +56,12 @@ from backend.control.loop import (
 )
 from backend.control.realtime import hold_cpu_wakeup_latency, raise_thread_priority
 from backend.control.sample import Sample
+from backend.control.trial_state import (
+    ArmedTrial,
+    RunningTrial,
+    TrialState,
+    TrialStateMachine,
+)
 from backend.inputs.hub import InputHub
 from backend.inputs.scripted import DialPolicy, ParticipantProfile, ScriptedParticipant
 from backend.inputs.state import InputSource, InputState
@@ -75,14 +88,6 @@ PRE_START_MAX_S = 10.0
 PRE_START_MAX_EVENTS = 10_000
 #: Grasp phases that end the grasp action (and with it the trial), as the samples hold them.
 _FINISHED_PHASES: frozenset[str] = frozenset(str(p) for p in GraspPhase if p.finished)
-
-
-class ServiceError(RuntimeError):
-    """A request the service cannot carry out now; the message says why and what to do."""
-
-
-class DialNotAtStartError(ServiceError):
-    """An absolute dial is not at the trial's initial alpha; bring it there, or override."""
 
 
 class TrialStore(Protocol):
@@ -181,28 +186,6 @@ class _SwitchRecorder:
         self.target.append(sample)
 
 
-@dataclass
-class _ArmedTrial:
-    """A trial set up and waiting for its start: its dial is live and recorded."""
-
-    spec: TrialSpec
-    #: Who armed it (the study's session id; None for the panel's own trials).
-    owner: int | None
-    armed_t: float
-    samples: deque[Sample]
-    #: The dial's changes so far: (loop time in s, detail).
-    alpha_changes: list[tuple[float, dict[str, Any]]]
-
-
-@dataclass
-class _RunningTrial:
-    trial_id: int
-    spec: TrialSpec
-    started_t: float
-    theta_sum: float = 0.0
-    theta_n: int = 0
-
-
 class ControlService:
     """Owns the robot, the loop thread, the input hub and the trial in progress."""
 
@@ -216,7 +199,10 @@ class ControlService:
         settings_snapshot: dict[str, Any] | None = None,
         rehearsal: bool = False,
         cpu_wakeup_latency_us: int = -1,
+        hub: InputHub | None = None,
     ) -> None:
+        """``hub`` is where the participant's input arrives (stamped on ``clock``, which it
+        must share); None: a hub of its own on ``clock`` (for tools and tests)."""
         self.robot = robot
         #: The CPU wake-up latency limit held while the loop runs (µs; -1: none).
         self.cpu_wakeup_latency_us = cpu_wakeup_latency_us
@@ -224,15 +210,15 @@ class ControlService:
         self.rehearsal = rehearsal
         #: The scripted participant's eyes (a tick listener) while it drives a trial.
         self._scripted_sees: Callable[[Sample], None] | None = None
-        #: Is alpha shown on the participant's display (the newest trial's ``show_alpha``).
-        self.alpha_shown = True
-        #: Is alpha hidden from the experimenter's live state (newest trial's ``blind``).
-        self.blind = False
+        self._alpha_shown = True
+        self._blind = False
         self._trial_end_listeners: list[Callable[[int, str, bool | None], None]] = []
         self.store = store
         self.clock: Clock = clock or RealTimeClock()
         self.settings_snapshot = settings_snapshot or {}
-        self.hub = InputHub(self.clock.now, on_lease_change=self._lease_changed)
+        #: The participant's input: the driving lease and the driver's newest input.
+        self.hub = hub if hub is not None else InputHub(self.clock.now)
+        self.hub.add_lease_listener(self._lease_changed)
         self._gate = _GatedInput(self.hub)
         self._recorder = _SwitchRecorder()
         self._intents: queue.SimpleQueue[tuple[Callable[[], Any], Future[Any]]] = (
@@ -241,8 +227,8 @@ class ControlService:
         self._finishing: queue.SimpleQueue[tuple[int, str, bool | None, bool | None] | None] = (
             queue.SimpleQueue()
         )
-        self._trial: _RunningTrial | None = None
-        self._armed: _ArmedTrial | None = None
+        #: The trial's state (idle, armed, running, estop), changed on the control thread.
+        self._trials: TrialStateMachine[TrialSpec] = TrialStateMachine()
         self._task, self._goal = "cylinder", "far"
         self._prev: Sample | None = None
         self._grasp_refusals_seen = 0
@@ -326,6 +312,40 @@ class ControlService:
         """Whether the loop thread is alive."""
         return self._thread is not None and self._thread.is_alive()
 
+    @property
+    def trial_state(self) -> TrialState:
+        """Where the trial stands: idle, armed, running, or estop (the e-stop engaged)."""
+        return self._trials.state
+
+    @property
+    def alpha_shown(self) -> bool:
+        """Is alpha shown on the participant's display (the newest trial's ``show_alpha``)."""
+        return self._alpha_shown
+
+    @property
+    def blind(self) -> bool:
+        """Is alpha hidden from the experimenter's live state (the newest trial's ``blind``,
+        until :meth:`set_blind` changes it)."""
+        return self._blind
+
+    def set_blind(self, blind: bool) -> None:
+        """Hide (True) or show alpha in the experimenter's live state and the 3D views.
+
+        The study's blinding switch: it applies to the newest trial, while it runs and
+        after, until the next trial is armed with its own ``blind``.
+        """
+        if not isinstance(blind, bool):
+            raise ServiceError(f"blind must be true or false, got {blind!r}")
+        self._blind = blind
+
+    @property
+    def _trial(self) -> RunningTrial[TrialSpec] | None:
+        return self._trials.running
+
+    @property
+    def _armed(self) -> ArmedTrial[TrialSpec] | None:
+        return self._trials.armed
+
     def _run_loop(self) -> None:
         raise_thread_priority()
         try:
@@ -385,8 +405,7 @@ class ControlService:
         """
 
         def arm_now() -> None:
-            if self._trial is not None:
-                raise ServiceError(f"trial {self._trial.trial_id} is running; it cannot be armed")
+            self._trials.require("arm")
             armed = self._armed
             if armed is not None and armed.spec == spec:
                 armed.owner = owner
@@ -461,8 +480,7 @@ class ControlService:
         )
 
         def begin() -> tuple[int, deque[Sample]]:
-            if self._trial is not None:
-                raise ServiceError(f"trial {self._trial.trial_id} is still running")
+            self._trials.require("start")  # before any change: a refusal changes nothing
             if self.robot.fault is not None:
                 raise ServiceError(f"the robot is in fault: {self.robot.fault}")
             armed = self._armed
@@ -479,11 +497,10 @@ class ControlService:
                     t=t,
                     detail={**change, "before_start": True},
                 )
-            self._armed = None
+            self._trials.start(RunningTrial(trial_id, spec, self.clock.now()))
             self._recorder.target = recorder
             self.loop.before_start = False
             self.loop.restart_ticks()
-            self._trial = _RunningTrial(trial_id, spec, self.clock.now())
             self._prev = None
             self._gate.open = True
             self.store.add_event(
@@ -554,6 +571,7 @@ class ControlService:
             )
             if self._trial is not None:
                 self._end_trial_now("aborted")
+            self._trials.engage_estop()
 
         self.submit(engage).result(timeout_s)
 
@@ -562,6 +580,8 @@ class ControlService:
 
         def release() -> None:
             self.loop.halted = False
+            if self._trials.state is TrialState.ESTOP:  # releasing twice is no error
+                self._trials.release_estop()
             self.store.add_event(
                 EventKind.ESTOP, trial_id=None, t=self.clock.now(), detail={"engaged": False}
             )
@@ -595,22 +615,23 @@ class ControlService:
     def _trial_id(self) -> int | None:
         return None if self._trial is None else self._trial.trial_id
 
-    def _arm_now(self, spec: TrialSpec, owner: int | None) -> _ArmedTrial:
+    def _arm_now(self, spec: TrialSpec, owner: int | None) -> ArmedTrial[TrialSpec]:
         """Arm ``spec``'s trial (on the control thread): scene, alpha, dial, pre-start record."""
+        self._trials.require("arm")
         self._setup_scene(spec.task, spec.goal)
         fixed = spec.alpha if spec.alpha_mode == AlphaMode.FIXED else None
         self.loop.set_alpha_mode(fixed, spec.alpha)
         if fixed is None:
             self.hub.reset_dial(spec.alpha)
-        self.alpha_shown, self.blind = spec.show_alpha, spec.blind
-        armed = _ArmedTrial(
+        self._alpha_shown, self._blind = spec.show_alpha, spec.blind
+        armed = ArmedTrial(
             spec,
             owner,
             self.clock.now(),
             deque(maxlen=max(1, round(PRE_START_MAX_S * self.loop.config.rate_hz))),
             [],
         )
-        self._armed = armed
+        self._trials.arm(armed)
         self._recorder.target = armed.samples
         self._prev = None
         self.loop.before_start = True
@@ -618,7 +639,7 @@ class ControlService:
         return armed
 
     def _disarm_now(self) -> None:
-        self._armed = None
+        self._trials.disarm()
         self._gate.open = False
         self.loop.before_start = False
         self._recorder.target = NullRecorder()
@@ -651,22 +672,19 @@ class ControlService:
 
     def _end_trial_intent(self, status: TrialStatus) -> Callable[[], int]:
         def end() -> int:
-            if self._trial is None:
-                raise ServiceError("no trial is running")
+            self._trials.require("end")
             return self._end_trial_now(status)
 
         return end
 
     def _end_trial_now(self, status: str, grasp_success: bool | None = None) -> int:
-        trial = self._trial
-        assert trial is not None
+        trial = self._trials.end()
         self._gate.open = False
         self._gate.source = self.hub
         if self._scripted_sees is not None:
             self.remove_tick_listener(self._scripted_sees)
             self._scripted_sees = None
         self._recorder.target = NullRecorder()
-        self._trial = None
         self.store.add_event(
             EventKind.TRIAL_END,
             trial_id=trial.trial_id,
@@ -730,9 +748,7 @@ class ControlService:
                 armed.alpha_changes.append((s.t, {"from": prev.alpha, "to": s.alpha}))
             self._prev = s
             return
-        if s.theta_d == s.theta_d:  # not NaN
-            trial.theta_sum += s.theta_d
-            trial.theta_n += 1
+        trial.add_theta_d(s.theta_d)
         prev = self._prev
         self._prev = s
         tid = trial.trial_id
@@ -888,7 +904,7 @@ class ControlService:
                 "alpha_mode": trial.spec.alpha_mode,
                 "show_alpha": trial.spec.show_alpha,
                 "elapsed_s": self.clock.now() - trial.started_t,
-                "theta_d_mean_rad": trial.theta_sum / trial.theta_n if trial.theta_n else None,
+                "theta_d_mean_rad": trial.theta_d_mean_rad,
             },
             "driver": self.hub.driver,
             "estop": self.loop.halted,
@@ -931,7 +947,7 @@ class ControlService:
                 out["trial"]["theta_d_mean_rad"] = None
         return out
 
-    def _armed_out(self, armed: _ArmedTrial) -> dict[str, Any]:
+    def _armed_out(self, armed: ArmedTrial[TrialSpec]) -> dict[str, Any]:
         spec = armed.spec
         return {
             "task": spec.task,

@@ -111,7 +111,8 @@ class InputHub:
     """The driving lease and the driver's newest input (thread-safe; an ``InputSource``).
 
     ``now`` is the loop clock, used to stamp each input at receipt.
-    ``on_lease_change(old, new, reason)`` is called whenever the driver changes.
+    ``on_lease_change(old, new, reason)`` is called whenever the driver changes,
+    as is every listener added later with :meth:`add_lease_listener`.
     """
 
     def __init__(
@@ -120,7 +121,9 @@ class InputHub:
         on_lease_change: Callable[[str | None, str | None, str], None] | None = None,
     ) -> None:
         self._now = now
-        self._on_lease_change = on_lease_change
+        self._lease_listeners: tuple[Callable[[str | None, str | None, str], None], ...] = (
+            () if on_lease_change is None else (on_lease_change,)
+        )
         self._lock = threading.Lock()
         self._clients: set[str] = set()
         self._driver: str | None = None
@@ -129,6 +132,10 @@ class InputHub:
         self._dial_alpha = 0.5
         self._dial_absolute: bool | None = None
         self._dial_reading: float | None = None
+
+    def add_lease_listener(self, listener: Callable[[str | None, str | None, str], None]) -> None:
+        """Call ``listener(old, new, reason)`` too whenever the driver changes (any thread)."""
+        self._lease_listeners = (*self._lease_listeners, listener)
 
     @property
     def driver(self) -> str | None:
@@ -246,5 +253,6 @@ class InputHub:
         old, self._driver = self._driver, client
         if old != client:  # the new driver's dial is not known until its first input
             self._dial_absolute = self._dial_reading = None
-        if old != client and self._on_lease_change is not None:
-            self._on_lease_change(old, client, reason)
+        if old != client:
+            for listener in self._lease_listeners:
+                listener(old, client, reason)

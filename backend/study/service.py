@@ -459,7 +459,7 @@ class StudyService:
                 and newest[0] == row.id
                 and self.control.current_trial_id in (None, newest[1])
             ):
-                self.control.blind = is_blind(newest[2], t.state)
+                self.control.set_blind(is_blind(newest[2], t.state))
         return rev
 
     def _start_trial(
