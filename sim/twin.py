@@ -28,6 +28,7 @@ import numpy.typing as npt
 from sim import scene, tasks
 from sim.cartesian import CartesianVelocityController, ControllerConfig
 from sim.grasp_phase import GraspPhase
+from sim.scene_poses import ScenePoses
 
 _log = logging.getLogger(__name__)
 
@@ -254,6 +255,15 @@ class Twin:
     def tcp_position(self) -> FloatArray:
         """TCP position (m, base frame, (3,)); a copy."""
         return self._s.tcp_xpos.copy()
+
+    def read_scene(self) -> ScenePoses:
+        """Every body's pose now, with the task (what the 3D view draws); copies.
+
+        Taken while another thread steps the twin, the poses can be up to one
+        timestep apart.
+        """
+        s = self._s
+        return ScenePoses(self.task, s.data.xpos.copy(), s.data.xquat.copy(), s.tcp_xpos.copy())
 
     def tcp_quaternion(self) -> FloatArray:
         """TCP orientation (w, x, y, z; base frame, (4,)); a new array."""

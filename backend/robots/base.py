@@ -1,4 +1,4 @@
-"""The interface every robot driver honours: the MuJoCo twin now, a Kinova Gen3 later.
+"""The interface every robot driver honours: the MuJoCo twin, and the Kinova Gen3.
 
 A driver is stateful hardware (or its stand-in) behind a connection: every
 call but ``connect`` requires one, and says so when it is missing. Commands
@@ -6,6 +6,8 @@ are TCP velocities in the base frame; ``command_velocity`` returns what was
 actually sent after the driver's own limits, so the loop records the truth.
 A driver declares the control rate it wants (the twin steps physics at 500 Hz;
 the Gen3's Kortex twist commands run at about 40 Hz), and the loop runs at it.
+``read_scene`` is what the 3D view draws: the twin's own bodies, or for an arm
+without a simulation a kinematic mirror of it (a model at its measured joints).
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import numpy as np
 import numpy.typing as npt
 
 from sim.grasp_phase import GraspPhase  # part of the interface: drivers report these
+from sim.scene_poses import ScenePoses  # part of the interface: what the view draws
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -97,6 +100,15 @@ class Robot(ABC):
         self._require_connection("read_state")
         return self._read_state()
 
+    def read_scene(self) -> ScenePoses:
+        """The scene's bodies now (the arm, the gripper, the object), for the 3D view.
+
+        Call it from the control thread (the view publishes from a tick listener):
+        a driver may update a mirror model here. Cheap: a few microseconds.
+        """
+        self._require_connection("read_scene")
+        return self._read_scene()
+
     def command_velocity(self, v_ee_base: FloatArray, dt: float) -> FloatArray:
         """Command TCP velocity ``v_ee_base`` (m/s, base frame) for the next ``dt`` seconds.
 
@@ -163,6 +175,9 @@ class Robot(ABC):
 
     @abstractmethod
     def _read_state(self) -> RobotState: ...
+
+    @abstractmethod
+    def _read_scene(self) -> ScenePoses: ...
 
     @abstractmethod
     def _command_velocity(self, v_ee_base: FloatArray, dt: float) -> FloatArray: ...

@@ -49,7 +49,14 @@ from typing import Any
 import numpy as np
 
 from backend.control.limits import Vec3, Workspace, brake_to_workspace3, clamp_speed3
-from backend.robots.base import FloatArray, GraspPhase, Robot, RobotError, RobotState
+from backend.robots.base import (
+    FloatArray,
+    GraspPhase,
+    Robot,
+    RobotError,
+    RobotState,
+    ScenePoses,
+)
 from backend.robots.kortex_frames import rotation_vector, tool_pose_to_tcp_quat
 from sim import tasks
 from sim.twin import Twin
@@ -277,13 +284,6 @@ class Gen3Robot(Robot):
     def fault(self) -> str | None:
         """Why the arm may not move (what happened and what to do), or None."""
         return self._fault
-
-    @property
-    def twin(self) -> Twin:
-        """A kinematic mirror of the arm (the twin at the measured joints), for the 3D view."""
-        if self._mirror is None:
-            raise RuntimeError(f"{self.name}: not connected; call connect() first")
-        return self._mirror
 
     @property
     def arm_state(self) -> str | None:
@@ -604,8 +604,6 @@ class Gen3Robot(Robot):
     def _read_state(self) -> RobotState:
         m = self._measured
         assert m is not None  # connect() took a first frame
-        if self._mirror is not None:
-            self._mirror.show_joints(m.q)
         opening = self.config.gripper_stroke_m * (1.0 - m.gripper_percent / 100.0)
         return RobotState(
             m.t_asked - self._t0,
@@ -618,6 +616,16 @@ class Gen3Robot(Robot):
             self._grasp_phase,
             self._grasp_succeeded,
         )
+
+    def _read_scene(self) -> ScenePoses:
+        # The kinematic mirror: the twin's model at the arm's measured joints (forward
+        # kinematics only, no physics). The object stays where the scene placed it: the
+        # driver does not see it.
+        m = self._measured
+        mirror = self._mirror
+        assert m is not None and mirror is not None  # connect() made both
+        mirror.show_joints(m.q)
+        return mirror.read_scene()
 
     def _command_velocity(self, v_ee_base: FloatArray, dt: float) -> FloatArray:
         cfg = self.config

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from backend.robots.base import FloatArray, Robot, RobotState
+from backend.robots.base import FloatArray, Robot, RobotState, ScenePoses
 from sim.twin import Twin
 
 
@@ -32,7 +32,7 @@ class TwinRobot(Robot):
 
     @property
     def twin(self) -> Twin:
-        """The simulation behind the driver (for the 3D view and for tests)."""
+        """The simulation behind the driver (for tests and tools; the view reads ``read_scene``)."""
         if self._twin is None:
             raise RuntimeError("twin: not connected; call connect() first")
         return self._twin
@@ -61,6 +61,9 @@ class TwinRobot(Robot):
             twin.grasp_succeeded,
             twin.grasp_first_close,
         )
+
+    def _read_scene(self) -> ScenePoses:
+        return self.twin.read_scene()
 
     def _command_velocity(self, v_ee_base: FloatArray, dt: float) -> FloatArray:
         return self.twin.step(v_ee_base, dt)

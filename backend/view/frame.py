@@ -11,6 +11,7 @@ import numpy as np
 import numpy.typing as npt
 
 from backend.control.sample import Sample
+from sim.scene_poses import ScenePoses
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -43,6 +44,47 @@ class ViewFrame:
     a_out: FloatArray
 
 
+def frame_from_scene(
+    model: Any,
+    scene: ScenePoses,
+    sample: Sample | None,
+    p_goal: npt.ArrayLike | None,
+    show_alpha: bool,
+) -> ViewFrame:
+    """A :class:`ViewFrame` of a robot's ``scene`` (``model`` its task's) and tick ``sample``.
+
+    Without a sample (no tick yet) alpha is NaN, the TCP is the scene's and the
+    arrows are zero. ``p_goal`` None means no goal (NaN: the marker is hidden).
+    """
+    goal = np.full(3, math.nan) if p_goal is None else np.array(p_goal, dtype=float).reshape(3)
+    if sample is None:
+        return ViewFrame(
+            model=model,
+            xpos=scene.xpos_base_m,
+            xquat=scene.xquat_base,
+            alpha=math.nan,
+            show_alpha=bool(show_alpha),
+            p_tcp=scene.p_tcp_base_m,
+            p_goal=goal,
+            a_user=_ZERO3,
+            a_robot=_ZERO3,
+            a_out=_ZERO3,
+        )
+    # The sample's arrays are never mutated (the loop replaces samples), so no copies.
+    return ViewFrame(
+        model=model,
+        xpos=scene.xpos_base_m,
+        xquat=scene.xquat_base,
+        alpha=float(sample.alpha),
+        show_alpha=bool(show_alpha),
+        p_tcp=sample.p_tcp,
+        p_goal=goal,
+        a_user=sample.a_user,
+        a_robot=sample.a_robot,
+        a_out=sample.a_out,
+    )
+
+
 def frame_from_twin(
     twin: Any, sample: Sample | None, p_goal: npt.ArrayLike | None, show_alpha: bool
 ) -> ViewFrame:
@@ -52,38 +94,8 @@ def frame_from_twin(
     object itself (``data.model``), so the pair is consistent even if the twin
     switches task meanwhile. The poses are copies; since the control thread may be
     inside a physics step while they are copied, a frame can mix poses up to one
-    timestep (2 ms) apart, which no one can see. Without a sample (no tick yet)
-    alpha is NaN, the TCP is the twin's and the arrows are zero. ``p_goal`` None
-    means no goal (NaN: the marker is hidden).
+    timestep (2 ms) apart, which no one can see. Otherwise as :func:`frame_from_scene`.
     """
     data: mujoco.MjData = twin.data
-    model = data.model
-    xpos = data.xpos.copy()
-    xquat = data.xquat.copy()
-    goal = np.full(3, math.nan) if p_goal is None else np.array(p_goal, dtype=float).reshape(3)
-    if sample is None:
-        return ViewFrame(
-            model=model,
-            xpos=xpos,
-            xquat=xquat,
-            alpha=math.nan,
-            show_alpha=bool(show_alpha),
-            p_tcp=twin.tcp_position(),
-            p_goal=goal,
-            a_user=_ZERO3,
-            a_robot=_ZERO3,
-            a_out=_ZERO3,
-        )
-    # The sample's arrays are never mutated (the loop replaces samples), so no copies.
-    return ViewFrame(
-        model=model,
-        xpos=xpos,
-        xquat=xquat,
-        alpha=float(sample.alpha),
-        show_alpha=bool(show_alpha),
-        p_tcp=sample.p_tcp,
-        p_goal=goal,
-        a_user=sample.a_user,
-        a_robot=sample.a_robot,
-        a_out=sample.a_out,
-    )
+    scene = ScenePoses(twin.task, data.xpos.copy(), data.xquat.copy(), twin.tcp_position())
+    return frame_from_scene(data.model, scene, sample, p_goal, show_alpha)

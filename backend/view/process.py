@@ -39,6 +39,7 @@ from backend.view.child import ViewConfig, run_view_process
 from backend.view.displays import DEFAULT_HOST, EXPERIMENTER_PORT, PARTICIPANT_PORT
 from backend.view.publisher import DEFAULT_RATE_HZ, MAX_RATE_HZ, MIN_RATE_HZ
 from sim import scene as sim_scene
+from sim.scene_poses import ScenePoses
 from sim.tasks import TASK_NAMES
 
 log = logging.getLogger(__name__)
@@ -75,11 +76,17 @@ class _Loop(Protocol):
     def config(self) -> Any: ...  # a LoopConfig: its rate_hz
 
 
+class SceneSource(Protocol):
+    """What the view draws from: a ``backend.robots.base.Robot`` (or a ``sim.twin.Twin``)."""
+
+    def read_scene(self) -> ScenePoses: ...
+
+
 class _Service(Protocol):
     """What the view needs of ``backend.control.service.ControlService``."""
 
     @property
-    def robot(self) -> Any: ...  # a TwinRobot: its ``twin`` is what the view draws
+    def robot(self) -> SceneSource: ...  # its ``read_scene`` is what the view draws
 
     @property
     def loop(self) -> _Loop: ...
@@ -151,7 +158,7 @@ class ViewProcess:
         self._stopped = False
         self._death_logged = False
         self._ticks = 0
-        self._twin: Any = None
+        self._source: SceneSource | None = None
         self._loop: _Loop | None = None
         self._task_index = {name: i for i, name in enumerate(TASK_NAMES)}
 
@@ -255,13 +262,14 @@ class ViewProcess:
         nice: int = 5,
         start_timeout_s: float = START_TIMEOUT_S,
     ) -> ViewProcess:
-        """Start the views for ``service``'s twin and publish from its control loop.
+        """Start the views for ``service``'s robot and publish from its control loop.
 
         Writes a first frame, then adds :meth:`on_tick` as the service's tick
         listener: a frame every ``publish_every`` ticks (default
         :func:`publish_every_for` the loop's rate and ``settings.view_rate_hz``).
         """
-        twin = service.robot.twin
+        robot = service.robot
+        task = robot.read_scene().task
         loop = service.loop
         rate = float(settings.view_rate_hz)
         every = publish_every or publish_every_for(float(loop.config.rate_hz), rate)
@@ -270,30 +278,29 @@ class ViewProcess:
             participant_port=settings.viser_port,
             experimenter_port=settings.viser_experimenter_port,
             rate_hz=rate,
-            task=twin.task if twin.task in TASK_NAMES else TASK_NAMES[0],
-            timestep=float(getattr(twin, "timestep", 0.002)),
+            task=task if task in TASK_NAMES else TASK_NAMES[0],
             publish_every=every,
             nice=nice,
             start_timeout_s=start_timeout_s,
         )
         view.show_alpha = show_alpha
         view.alpha_blind = alpha_blind
-        view.follow(twin, loop)
+        view.follow(robot, loop)
         service.add_tick_listener(view.on_tick)
         return view
 
-    def follow(self, twin: Any, loop: _Loop) -> None:
-        """Draw ``twin`` with ``loop``'s goal from now on (:meth:`on_tick`); writes a frame now.
+    def follow(self, source: SceneSource, loop: _Loop) -> None:
+        """Draw ``source`` with ``loop``'s goal from now on (:meth:`on_tick`); writes a frame now.
 
         Call it before the tick listener is added (one writer at a time).
         """
-        self._twin, self._loop = twin, loop
-        self.publish(twin, getattr(loop, "latest", None), loop.p_goal)
+        self._source, self._loop = source, loop
+        self.publish(source, getattr(loop, "latest", None), loop.p_goal)
 
     # -- on the control thread ----------------------------------------------------------------
 
     def on_tick(self, sample: Sample) -> None:
-        """The tick listener: every ``publish_every``-th tick, :meth:`publish` the twin now.
+        """The tick listener: every ``publish_every``-th tick, :meth:`publish` the scene now.
 
         Runs on the control thread; costs a counter on most ticks and a few
         microseconds on the others; never raises, never waits.
@@ -303,16 +310,19 @@ class ViewProcess:
         self._ticks += 1
         if self._ticks % self.publish_every:
             return
-        loop = self._loop
-        if loop is not None:
-            self.publish(self._twin, sample, loop.p_goal)
+        loop, source = self._loop, self._source
+        if loop is not None and source is not None:
+            self.publish(source, sample, loop.p_goal)
 
-    def publish(self, twin: Any, sample: Sample | None, p_goal: npt.ArrayLike | None) -> bool:
-        """Write a frame of ``twin`` now with tick ``sample`` (None: no tick yet) and goal.
+    def publish(
+        self, source: SceneSource, sample: Sample | None, p_goal: npt.ArrayLike | None
+    ) -> bool:
+        """Write a frame of ``source``'s scene now with tick ``sample`` (None: no tick yet).
 
-        ``twin`` is a ``sim.twin.Twin`` (its ``task`` and ``data``); ``p_goal`` None
-        hides the goal marker. Only memory writes: call it from one thread at a
-        time (the control thread). Returns whether a frame was written; never raises.
+        ``source`` is the robot (its ``read_scene``); ``p_goal`` None hides the goal
+        marker. Memory writes only (and the robot's scene read): call it from one
+        thread at a time (the control thread). Returns whether a frame was
+        written; never raises.
         """
         if self._stopped:
             return False
@@ -323,10 +333,10 @@ class ViewProcess:
             blind = self.alpha_blind
             if callable(blind):
                 blind = blind()
-            data = twin.data
+            scene = source.read_scene()
             goal = _NAN3 if p_goal is None else p_goal
             if sample is None:
-                alpha, p_tcp = math.nan, twin.tcp_position()
+                alpha, p_tcp = math.nan, scene.p_tcp_base_m
                 a_user = a_robot = a_out = _ZERO3
             else:
                 alpha, p_tcp = sample.alpha, sample.p_tcp
@@ -335,9 +345,9 @@ class ViewProcess:
                 alpha = math.nan
                 a_user = a_robot = a_out = _ZERO3
             return self.channel.write(
-                task_index=self._task_index.get(twin.task, -1),
-                xpos=data.xpos,
-                xquat=data.xquat,
+                task_index=self._task_index.get(scene.task, -1),
+                xpos=scene.xpos_base_m,
+                xquat=scene.xquat_base,
                 alpha=alpha,
                 show_alpha=bool(show),
                 p_tcp=p_tcp,

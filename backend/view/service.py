@@ -7,7 +7,8 @@ the control loop's tick listener (``ViewService.start(service, settings)``,
 before the control service.
 
 :class:`InProcessViewService` is the same views on threads of the server
-process, fed by :class:`TwinFrameSource` reading the loop's ``latest`` sample:
+process, fed by :class:`SceneFrameSource` reading the robot's scene and the loop's
+``latest`` sample:
 simpler, but each frame's ~2 ms of Python then competes with the control loop
 for the GIL (see ``backend.view.bench``). It is kept for comparison and for
 tools that have no control loop to hook into.
@@ -21,8 +22,9 @@ from collections.abc import Callable
 from typing import Any
 
 from backend.view.displays import DEFAULT_HOST, ExperimenterDisplay, ParticipantDisplay
-from backend.view.frame import ViewFrame, frame_from_twin
+from backend.view.frame import ViewFrame, frame_from_scene
 from backend.view.process import (  # one definition of each
+    SceneSource,
     ViewProcess,
     ViewStartError,
     _Loop,
@@ -30,34 +32,45 @@ from backend.view.process import (  # one definition of each
     _ViewSettings,
 )
 from backend.view.publisher import ViewPublisher
+from sim import scene as sim_scene
 
-__all__ = ["InProcessViewService", "TwinFrameSource", "ViewService", "ViewStartError"]
+__all__ = [
+    "InProcessViewService",
+    "SceneFrameSource",
+    "TwinFrameSource",
+    "ViewService",
+    "ViewStartError",
+]
 
 log = logging.getLogger(__name__)
 
 
-class TwinFrameSource:
-    """``get_frame`` for the publisher: the twin's poses with the loop's newest sample.
+class SceneFrameSource:
+    """``get_frame`` for the publisher: the robot's scene with the loop's newest sample.
 
-    Returns the same frame again while neither the sample nor the goal changed, so
-    the publisher skips it. ``show_alpha`` is read at each frame (a bool, or a
-    callable for a policy such as "hidden in the perception test").
+    ``robot`` is anything with ``read_scene`` (a ``Robot``, or a ``sim.twin.Twin``);
+    the model is its task's (``sim.scene.build_model``, cached: the twin's own).
+    Returns the same frame again while neither the sample, the goal nor the task
+    changed, so the publisher skips it. ``show_alpha`` is read at each frame (a
+    bool, or a callable for a policy such as "hidden in the perception test").
+    Runs on the publisher's thread: the twin's poses may then be up to one
+    physics step apart, which no one can see.
     """
 
     def __init__(
-        self, twin: Any, loop: _Loop, show_alpha: bool | Callable[[], bool] = True
+        self, robot: SceneSource, loop: _Loop, show_alpha: bool | Callable[[], bool] = True
     ) -> None:
-        self.twin = twin
+        self.robot = robot
         self.loop = loop
         self.show_alpha = show_alpha
-        self._key: tuple[Any, ...] = ()  # (sample, goal, show, data) of the frame below
+        self._key: tuple[Any, ...] = ()  # (sample, goal, show, task) of the frame below
         self._frame: ViewFrame | None = None
 
     def __call__(self) -> ViewFrame:
         sample = self.loop.latest
         goal = self.loop.p_goal
         show = bool(self.show_alpha() if callable(self.show_alpha) else self.show_alpha)
-        data = self.twin.data
+        scene = self.robot.read_scene()
         frame, key = self._frame, self._key
         # By identity: the loop replaces its sample each tick and its goal per trial.
         same = (
@@ -66,12 +79,17 @@ class TwinFrameSource:
             and key[0] is sample
             and key[1] is goal
             and key[2] is show
-            and key[3] is data
+            and key[3] == scene.task
         )
         if frame is None or not same:
-            frame = frame_from_twin(self.twin, sample, goal, show)
-            self._frame, self._key = frame, (sample, goal, show, data)
+            model = sim_scene.build_model(scene.task)
+            frame = frame_from_scene(model, scene, sample, goal, show)
+            self._frame, self._key = frame, (sample, goal, show, scene.task)
         return frame
+
+
+#: The former name of :class:`SceneFrameSource`.
+TwinFrameSource = SceneFrameSource
 
 
 class InProcessViewService:
@@ -82,7 +100,7 @@ class InProcessViewService:
         participant: ParticipantDisplay,
         experimenter: ExperimenterDisplay,
         publisher: ViewPublisher,
-        source: TwinFrameSource,
+        source: SceneFrameSource,
     ) -> None:
         self.participant = participant
         self.experimenter = experimenter
@@ -98,17 +116,17 @@ class InProcessViewService:
         host: str = DEFAULT_HOST,
         show_alpha: bool | Callable[[], bool] = True,
     ) -> InProcessViewService:
-        """Build both displays for ``service``'s twin and start publishing at the set rate."""
-        twin = service.robot.twin
-        participant = ParticipantDisplay(twin.model, host=host, port=settings.viser_port)
+        """Build both displays for ``service``'s robot and start publishing at the set rate."""
+        model = sim_scene.build_model(service.robot.read_scene().task)
+        participant = ParticipantDisplay(model, host=host, port=settings.viser_port)
         try:
             experimenter = ExperimenterDisplay(
-                twin.model, host=host, port=settings.viser_experimenter_port
+                model, host=host, port=settings.viser_experimenter_port
             )
         except BaseException:
             participant.stop()
             raise
-        source = TwinFrameSource(twin, service.loop, show_alpha)
+        source = SceneFrameSource(service.robot, service.loop, show_alpha)
         publisher = ViewPublisher(
             source, (participant, experimenter), rate_hz=settings.view_rate_hz
         )
