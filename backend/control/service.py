@@ -57,10 +57,12 @@ from backend.control.loop import (
 from backend.control.realtime import hold_cpu_wakeup_latency, raise_thread_priority
 from backend.control.sample import Sample
 from backend.control.trial_state import (
+    FINISHED_PHASES,
     ArmedTrial,
     RunningTrial,
     TrialState,
     TrialStateMachine,
+    tick_events,
 )
 from backend.inputs.hub import InputHub
 from backend.inputs.scripted import DialPolicy, ParticipantProfile, ScriptedParticipant
@@ -84,10 +86,6 @@ DIAL_START_TOLERANCE = 0.025
 #: time): the seconds before the start at the full rate, without letting a long wait (the
 #: object being placed) outweigh the trial itself; ``alpha_change`` events cover it all.
 PRE_START_MAX_S = 10.0
-#: At most this many ``alpha_change`` events are kept from the armed time before a start.
-PRE_START_MAX_EVENTS = 10_000
-#: Grasp phases that end the grasp action (and with it the trial), as the samples hold them.
-_FINISHED_PHASES: frozenset[str] = frozenset(str(p) for p in GraspPhase if p.finished)
 
 
 class TrialStore(Protocol):
@@ -739,13 +737,8 @@ class ControlService:
         if trial is None:
             armed = self._armed
             prev = self._prev
-            if (
-                armed is not None
-                and prev is not None
-                and s.alpha != prev.alpha
-                and len(armed.alpha_changes) < PRE_START_MAX_EVENTS
-            ):
-                armed.alpha_changes.append((s.t, {"from": prev.alpha, "to": s.alpha}))
+            if armed is not None and prev is not None and s.alpha != prev.alpha:
+                armed.note_alpha_change(s.t, prev.alpha, s.alpha)
             self._prev = s
             return
         trial.add_theta_d(s.theta_d)
@@ -754,32 +747,9 @@ class ControlService:
         tid = trial.trial_id
         add = self.store.add_event
         if prev is not None:
-            if s.alpha != prev.alpha:
-                add(
-                    EventKind.ALPHA_CHANGE,
-                    trial_id=tid,
-                    t=s.t,
-                    detail={"from": prev.alpha, "to": s.alpha},
-                )
-            if s.grasp_button != prev.grasp_button:
-                add(
-                    EventKind.BUTTON,
-                    trial_id=tid,
-                    t=s.t,
-                    detail={"button": "grasp", "pressed": s.grasp_button},
-                )
-            if s.stale_input != prev.stale_input:
-                add(
-                    EventKind.STALE_INPUT,
-                    trial_id=tid,
-                    t=s.t,
-                    detail={"stale": s.stale_input, "input_age_s": _finite(s.input_age)},
-                )
-            if s.grasp_phase != prev.grasp_phase:
-                finished = s.grasp_phase in _FINISHED_PHASES
-                kind = EventKind.GRASP_RESULT if finished else EventKind.GRASP_PHASE
-                add(kind, trial_id=tid, t=s.t, detail={"phase": s.grasp_phase})
-        if s.grasp_phase in _FINISHED_PHASES:
+            for kind, detail in tick_events(prev, s):
+                add(kind, trial_id=tid, t=s.t, detail=detail)
+        if s.grasp_phase in FINISHED_PHASES:
             self._end_trial_now(TrialStatusValue.OK, s.grasp_phase == GraspPhase.SUCCEEDED)
 
     def _input_refused(self, t: float, reason: str) -> None:

@@ -27,9 +27,15 @@ from typing import Any, Final, Generic, Literal, TypeVar
 
 from backend.control.errors import ServiceError
 from backend.control.sample import Sample
+from backend.vocabulary import EventKind, GraspPhase
 
 #: The request a trial was made for (the service's ``TrialSpec``).
 SpecT = TypeVar("SpecT")
+
+#: At most this many ``alpha_change`` events are kept from the armed time before a start.
+PRE_START_MAX_EVENTS = 10_000
+#: Grasp phases that end the grasp action (and with it the trial), as the samples hold them.
+FINISHED_PHASES: Final[frozenset[str]] = frozenset(str(p) for p in GraspPhase if p.finished)
 
 Transition = Literal["arm", "disarm", "start", "end", "engage_estop", "release_estop"]
 
@@ -87,6 +93,11 @@ class ArmedTrial(Generic[SpecT]):
     #: The dial's changes so far: (loop time in s, detail).
     alpha_changes: list[tuple[float, dict[str, Any]]] = field(default_factory=list)
 
+    def note_alpha_change(self, t: float, old: float, new: float) -> None:
+        """Keep the dial's change at loop time ``t`` (s), up to ``PRE_START_MAX_EVENTS``."""
+        if len(self.alpha_changes) < PRE_START_MAX_EVENTS:
+            self.alpha_changes.append((t, {"from": old, "to": new}))
+
 
 @dataclass
 class RunningTrial(Generic[SpecT]):
@@ -108,6 +119,27 @@ class RunningTrial(Generic[SpecT]):
     def theta_d_mean_rad(self) -> float | None:
         """The mean disagreement angle so far (rad), None before the first counted tick."""
         return self.theta_sum / self.theta_n if self.theta_n else None
+
+
+def tick_events(prev: Sample, s: Sample) -> list[tuple[EventKind, dict[str, Any]]]:
+    """What a running trial records of tick ``s`` against the tick before: (kind, detail).
+
+    A change of alpha, of the grasp button, of the input's staleness, of the grasp's
+    phase (its end as ``grasp_result``). Cheap: the control thread calls it every tick.
+    """
+    events: list[tuple[EventKind, dict[str, Any]]] = []
+    if s.alpha != prev.alpha:
+        events.append((EventKind.ALPHA_CHANGE, {"from": prev.alpha, "to": s.alpha}))
+    if s.grasp_button != prev.grasp_button:
+        events.append((EventKind.BUTTON, {"button": "grasp", "pressed": s.grasp_button}))
+    if s.stale_input != prev.stale_input:
+        age = s.input_age if math.isfinite(s.input_age) else None
+        events.append((EventKind.STALE_INPUT, {"stale": s.stale_input, "input_age_s": age}))
+    if s.grasp_phase != prev.grasp_phase:
+        finished = s.grasp_phase in FINISHED_PHASES
+        kind = EventKind.GRASP_RESULT if finished else EventKind.GRASP_PHASE
+        events.append((kind, {"phase": s.grasp_phase}))
+    return events
 
 
 class TrialStateMachine(Generic[SpecT]):

@@ -5,19 +5,25 @@ from __future__ import annotations
 import math
 from collections import deque
 
+import numpy as np
 import pytest
+from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, invariant, precondition, rule
 
 from backend.control.errors import ServiceError
+from backend.control.sample import Sample
 from backend.control.trial_state import (
     ALLOWED_FROM,
+    PRE_START_MAX_EVENTS,
     ArmedTrial,
     RunningTrial,
     TrialState,
     TrialStateMachine,
     TrialTransitionError,
+    tick_events,
 )
+from backend.vocabulary import EventKind, GraspPhase
 
 
 def armed(spec: str) -> ArmedTrial[str]:
@@ -151,3 +157,48 @@ def test_the_mean_disagreement_skips_nan_ticks() -> None:
     for theta in (0.2, float("nan"), 0.4):
         trial.add_theta_d(theta)
     assert trial.theta_d_mean_rad == pytest.approx(0.3)
+
+
+def sample(alpha: float, button: bool, stale: bool, phase: str, age: float) -> Sample:
+    z = np.zeros(3)
+    return Sample(
+        0, 1.0, alpha, 0.0, 0.0, 0.0, button, age, z, z, z, z, z, math.nan, z,
+        np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(7), np.zeros(7), 0.08, phase,
+        stale, False, False, False,
+    )  # fmt: skip
+
+
+ticks = st.tuples(
+    st.sampled_from([0.0, 0.25, 1.0]),
+    st.booleans(),
+    st.booleans(),
+    st.sampled_from([str(p) for p in GraspPhase]),
+    st.sampled_from([0.004, math.inf]),
+)
+
+
+@given(ticks, ticks)
+def test_a_tick_records_exactly_what_changed_since_the_tick_before(a: tuple, b: tuple) -> None:
+    prev, s = sample(*a), sample(*b)
+    events = dict(tick_events(prev, s))
+    assert (EventKind.ALPHA_CHANGE in events) == (s.alpha != prev.alpha)
+    assert (EventKind.BUTTON in events) == (s.grasp_button != prev.grasp_button)
+    assert (EventKind.STALE_INPUT in events) == (s.stale_input != prev.stale_input)
+    phase_kinds = {EventKind.GRASP_PHASE, EventKind.GRASP_RESULT} & events.keys()
+    assert bool(phase_kinds) == (s.grasp_phase != prev.grasp_phase)
+    if phase_kinds:
+        (kind,) = phase_kinds
+        assert (kind == EventKind.GRASP_RESULT) == GraspPhase(s.grasp_phase).finished
+    if EventKind.STALE_INPUT in events:
+        age = events[EventKind.STALE_INPUT]["input_age_s"]
+        assert age == (s.input_age if math.isfinite(s.input_age) else None)
+    if EventKind.ALPHA_CHANGE in events:
+        assert events[EventKind.ALPHA_CHANGE] == {"from": prev.alpha, "to": s.alpha}
+
+
+def test_the_armed_time_keeps_at_most_its_share_of_dial_changes() -> None:
+    trial = armed("cylinder/far")
+    for i in range(PRE_START_MAX_EVENTS + 5):
+        trial.note_alpha_change(float(i), 0.5, 0.6)
+    assert len(trial.alpha_changes) == PRE_START_MAX_EVENTS
+    assert trial.alpha_changes[0] == (0.0, {"from": 0.5, "to": 0.6})
