@@ -146,6 +146,15 @@ class Settings(BaseSettings):
             )
         return self
 
+    @model_validator(mode="after")
+    def _speed_needs_the_twin(self) -> Settings:
+        if self.rehearsal_speed != 1.0 and self.robot != "twin":
+            raise ValueError(
+                f"rehearsal_speed > 1 runs on the twin only: the {self.robot} moves in real "
+                "time (use rehearsal_speed 1 with it)"
+            )
+        return self
+
     @property
     def loopback_only(self) -> bool:
         """Is the web service reachable from this machine only (no login needed)?"""

@@ -33,6 +33,13 @@ def test_a_faster_clock_needs_the_rehearsal():
     assert Settings(rehearsal=True, rehearsal_speed=4.0).rehearsal_speed == 4.0
 
 
+@pytest.mark.parametrize("robot", ["gen3", "gen3-emulator"])
+def test_a_faster_clock_runs_on_the_twin_only(robot: str):
+    with pytest.raises(ValidationError, match=f"twin only: the {robot} moves in real time"):
+        Settings(robot=robot, rehearsal=True, rehearsal_speed=4.0)
+    assert Settings(robot=robot, rehearsal=True).rehearsal_speed == 1.0
+
+
 @pytest.mark.parametrize(
     ("host", "loopback"),
     [
