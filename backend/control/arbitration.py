@@ -10,6 +10,10 @@ Every function here follows the paper's section "System implementation":
 - *Metrics* (Eq. 2): the disagreement angle
   ``theta_d = atan2(|a_out x a_user|, a_out . a_user)``.
 
+Beyond the paper, ``agency_cap_alpha`` caps alpha so that the arbitrated
+command never departs more than ``theta_max`` from the user's (the
+``agency_cap`` assistance).
+
 All vectors are Cartesian TCP velocities or positions in the robot's base frame
 (x forward, away from the participant; y left; z up), shape (3,), in m/s or m.
 
@@ -99,6 +103,27 @@ def disagreement_angle3(a_out: Vec3, a_user: Vec3) -> float:
     cy = oz * ux - ox * uz
     cz = ox * uy - oy * ux
     return math.atan2(math.sqrt(cx * cx + cy * cy + cz * cz), ox * ux + oy * uy + oz * uz)
+
+
+def agency_cap_alpha3(
+    a_user: Vec3, a_robot: Vec3, alpha_requested: float, theta_max_rad: float
+) -> tuple[float, bool]:
+    """``agency_cap_alpha`` on validated floats."""
+    ux, uy, uz = a_user
+    rx, ry, rz = a_robot
+    if (ux == 0.0 and uy == 0.0 and uz == 0.0) or (rx == 0.0 and ry == 0.0 and rz == 0.0):
+        return alpha_requested, False
+    cx = uy * rz - uz * ry
+    cy = uz * rx - ux * rz
+    cz = ux * ry - uy * rx
+    phi = math.atan2(math.sqrt(cx * cx + cy * cy + cz * cz), ux * rx + uy * ry + uz * rz)
+    if phi <= theta_max_rad:
+        return alpha_requested, False
+    s = math.sin(theta_max_rad)
+    alpha_cap = s / (math.sin(phi - theta_max_rad) + s)
+    if alpha_requested <= alpha_cap:
+        return alpha_requested, False
+    return alpha_cap, True
 
 
 def goal_rule3(
@@ -191,6 +216,67 @@ def disagreement_angle(a_out: npt.ArrayLike, a_user: npt.ArrayLike) -> float:
     NaN when either vector is zero (no direction to disagree with).
     """
     return disagreement_angle3(as_vec3("a_out", a_out), as_vec3("a_user", a_user))
+
+
+def check_theta_max(theta_max_rad: object) -> float:
+    """``theta_max_rad`` as a float in (0, pi], or ``ValueError``."""
+    if isinstance(theta_max_rad, bool) or not (
+        isinstance(theta_max_rad, (int, float, np.floating)) and 0.0 < theta_max_rad <= math.pi
+    ):
+        raise ValueError(f"theta_max must be an angle in (0, pi] rad, got {theta_max_rad!r}")
+    return float(theta_max_rad)
+
+
+def agency_cap_alpha(
+    a_user: npt.ArrayLike, a_robot: npt.ArrayLike, alpha_requested: float, theta_max_rad: float
+) -> tuple[float, bool]:
+    """The largest alpha <= ``alpha_requested`` keeping Eq. 1 within ``theta_max_rad`` of a_user.
+
+    Returns ``(alpha_used, bound)``; ``bound`` is True when the cap lowered alpha.
+
+    Derivation. Eq. 1 blends the unit directions ``u = unit(a_user)`` and
+    ``r = unit(a_robot)``: ``b(alpha) = alpha r + (1 - alpha) u``. Let ``phi`` in
+    [0, pi] be the angle between ``u`` and ``r``. In their plane, ``b`` has the
+    component ``(1 - alpha) + alpha cos(phi)`` along ``u`` and ``alpha sin(phi)``
+    across it, so the disagreement angle theta(alpha) between ``b`` and ``u`` obeys
+
+        tan(theta) = alpha sin(phi) / ((1 - alpha) + alpha cos(phi)),
+
+    which rises monotonically from 0 at alpha = 0 to ``phi`` at alpha = 1 (for
+    ``phi < pi``). Hence:
+
+    - ``phi <= theta_max``: no alpha breaks the bound; alpha is not capped.
+    - otherwise theta(alpha) = theta_max has the single root (cross-multiply
+      ``alpha sin(phi) cos(theta_max) = sin(theta_max) ((1 - alpha) + alpha cos(phi))``)
+
+          alpha_cap = sin(theta_max) / (sin(phi - theta_max) + sin(theta_max)),
+
+      and ``alpha_used = min(alpha_requested, alpha_cap)``. The denominator is at
+      least ``sin(theta_max) > 0`` because ``0 < phi - theta_max <= pi - theta_max``.
+
+    Degenerate inputs: a zero ``a_user`` (Eq. 1 then gives no motion at all) or a
+    zero ``a_robot`` (the blend is the user's direction: theta = 0) never bind.
+    Opposite directions (``phi = pi``) give ``alpha_cap = 1/2`` for any theta_max
+    below pi: below 1/2 the blend points along ``u`` (theta = 0), at exactly 1/2 it
+    is zero and ``arbitrate`` commands no motion (theta_d undefined), so the arm
+    never moves against the user.
+
+    Continuity: ``alpha_cap`` is continuous in ``phi`` (it is 1 at
+    ``phi = theta_max``, where the cap starts binding) with
+    ``|d alpha_cap / d phi| <= 1 / sin(theta_max)``; so ``alpha_used`` is
+    continuous in the requested alpha (slope at most 1) and in both directions
+    away from zero vectors.
+
+    The bound is on the arbitrated command; the goal rule and the speed limit
+    only scale it (direction kept), while the workspace box may turn it (the
+    safety limits come first, flagged by ``workspace_limited``).
+
+    Raises ``ValueError`` when ``alpha_requested`` is outside [0, 1],
+    ``theta_max_rad`` outside (0, pi], or any input is not finite.
+    """
+    a = check_alpha(alpha_requested)
+    theta_max = check_theta_max(theta_max_rad)
+    return agency_cap_alpha3(as_vec3("a_user", a_user), as_vec3("a_robot", a_robot), a, theta_max)
 
 
 def apply_goal_rule(
