@@ -30,10 +30,19 @@ import numpy.typing as npt
 
 from backend.control.arbitration import (
     Vec3,
+    agency_cap_alpha3,
     arbitrate3,
+    check_theta_max,
     disagreement_angle3,
     goal_rule3,
     robot_command3,
+)
+from backend.control.goal_inference import (
+    GoalInferenceConfig,
+    check_goals,
+    inferred_goal,
+    uniform_posterior,
+    update_posterior,
 )
 from backend.control.limits import (
     GRASP_EDGE_MESSAGE,
@@ -305,6 +314,13 @@ class ControlLoop:
         #: and the last one: (loop time s, the reason the panel shows).
         self.grasp_refusals = 0
         self.last_grasp_refusal: tuple[float, str] | None = None
+        #: The agency cap's theta_max (rad), or None: alpha is used as requested.
+        self.theta_max_rad: float | None = None
+        # Goal inference: the candidates (None: off, the robot heads for p_goal), the
+        # filter's settings and its belief.
+        self._goal_candidates3: tuple[Vec3, ...] | None = None
+        self._inference = GoalInferenceConfig()
+        self._goal_posterior: tuple[float, ...] = ()
 
     @property
     def p_goal(self) -> FloatArray:
@@ -333,6 +349,36 @@ class ControlLoop:
         """
         self.config = replace(self.config, alpha_fixed=alpha_fixed, alpha_initial=alpha_initial)
         self._alpha = alpha_fixed if alpha_fixed is not None else alpha_initial
+
+    def set_agency_cap(self, theta_max_rad: float | None) -> None:
+        """Cap alpha so Eq. 1 stays within ``theta_max_rad`` of the user (None: no cap).
+
+        Call it between ticks (a ``before_tick`` hook, or while the loop is stopped).
+        """
+        self.theta_max_rad = None if theta_max_rad is None else check_theta_max(theta_max_rad)
+
+    def set_goal_inference(
+        self,
+        candidates: npt.ArrayLike | None,
+        config: GoalInferenceConfig | None = None,
+    ) -> None:
+        """Infer the goal among ``candidates`` (m, base frame, 2-3 rows); None: use ``p_goal``.
+
+        Resets the belief to uniform. Call it between ticks.
+        """
+        if candidates is None:
+            self._goal_candidates3 = None
+            self._goal_posterior = ()
+            return
+        goals = check_goals([tuple(row) for row in np.asarray(candidates, dtype=float)])
+        self._goal_candidates3 = goals
+        self._inference = config or GoalInferenceConfig()
+        self._goal_posterior = uniform_posterior(len(goals))
+
+    @property
+    def goal_posterior(self) -> tuple[float, ...]:
+        """Goal inference's current belief over the candidates (empty when it is off)."""
+        return self._goal_posterior
 
     def restart_ticks(self) -> None:
         """Number the next tick 0 (a trial's samples count from its first tick)."""
@@ -386,16 +432,43 @@ class ControlLoop:
         else:
             a_user = joystick_to_velocity3(inp, cfg.v_max, cfg.deadzone)
             self._a_user, self._a_user_input, self._a_user_config = a_user, inp, cfg
-        a_robot = robot_command3(p_tcp, p_goal, cfg.v_max, cfg.slow_radius, cfg.goal_tol)
         grasping = state.grasp_phase.running
         halted = self.halted
         holding = self.before_start
-        if stale or grasping or halted or invalid_state or holding:
+        driving = not (stale or grasping or halted or invalid_state or holding)
+        goals = self._goal_candidates3
+        goal_index: int | None = None
+        assisted = True
+        if goals is not None:
+            if driving:  # evidence only from commands that move the arm
+                self._goal_posterior = update_posterior(
+                    self._goal_posterior, p_tcp, a_user, goals, cfg.period_s, self._inference
+                )
+            goal_index = inferred_goal(self._goal_posterior, self._inference.threshold)
+            assisted = goal_index is not None
+            if goal_index is not None:
+                p_goal = goals[goal_index]
+        a_robot = (
+            robot_command3(p_tcp, p_goal, cfg.v_max, cfg.slow_radius, cfg.goal_tol)
+            if assisted
+            else _ZERO_VEC
+        )
+        alpha_used, alpha_capped = alpha, False
+        if not driving:
             a_out = _ZERO_VEC
             goal_limited = speed_limited = workspace_limited = False
         else:
-            a_out = arbitrate3(a_user, a_robot, alpha)
-            a_out, goal_limited = goal_rule3(a_out, a_user, a_robot, p_tcp, p_goal, cfg.goal_tol)
+            if self.theta_max_rad is not None:
+                alpha_used, alpha_capped = agency_cap_alpha3(
+                    a_user, a_robot, alpha, self.theta_max_rad
+                )
+            a_out = arbitrate3(a_user, a_robot, alpha_used)
+            if assisted:  # no goal to slow down at while none is inferred
+                a_out, goal_limited = goal_rule3(
+                    a_out, a_user, a_robot, p_tcp, p_goal, cfg.goal_tol
+                )
+            else:
+                goal_limited = False
             a_out, speed_limited = clamp_speed3(a_out, cfg.v_max)
             a_out, workspace_limited = brake_to_workspace3(
                 a_out, p_tcp, cfg.workspace, cfg.workspace_brake_s
@@ -450,6 +523,10 @@ class ControlLoop:
             goal_limited=goal_limited,
             estop=halted,
             before_start=holding,
+            alpha_used=alpha_used,
+            alpha_capped=alpha_capped,
+            goal_posterior=self._goal_posterior,
+            goal_inferred=goal_index,
         )
         self.recorder.append(sample)
         self.latest = sample

@@ -23,8 +23,9 @@ class Sample:  # not frozen: a frozen init costs 4x, at 500 Hz
     velocity the robot measured at the start of the tick. ``theta_d``
     is the disagreement angle between ``a_out`` and ``a_user`` (rad; NaN when
     either is zero). Joystick axes and ``alpha`` are as read (the loop's alpha,
-    fixed or dial). ``input_age`` is the age of the input used (s; inf when
-    there was none).
+    fixed or dial: the *requested* alpha); ``alpha_used`` is the alpha Eq. 1 ran
+    with (the agency cap may lower it; None: the requested one). ``input_age`` is
+    the age of the input used (s; inf when there was none).
     """
 
     tick: int
@@ -59,3 +60,11 @@ class Sample:  # not frozen: a frozen init costs 4x, at 500 Hz
     estop: bool = False
     #: The trial was armed but had not started: the dial is live, the arm holds still.
     before_start: bool = False
+    #: The alpha arbitration used (the agency cap's; None: ``alpha`` itself).
+    alpha_used: float | None = None
+    #: The agency cap bound: ``alpha_used`` is below the requested ``alpha``.
+    alpha_capped: bool = False
+    #: Goal inference's posterior over the trial's candidate goals, in their order (empty: off).
+    goal_posterior: tuple[float, ...] = ()
+    #: Index of the goal the robot assisted toward (None: off, or no goal confident enough).
+    goal_inferred: int | None = None

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,12 +48,14 @@ def run_scripted_trial(
     clock: Clock | None = None,
     timeout_s: float = 60.0,
     silent_after_s: float | None = None,
+    setup: Callable[[ControlLoop], None] | None = None,
 ) -> TrialResult:
     """Reset ``robot`` to ``task``/``goal`` and let a scripted participant (``seed``) do the trial.
 
     The trial ends when the grasp action has finished, or after ``timeout_s``
     seconds of loop time. ``clock`` defaults to a simulated one (as fast as
-    possible); pass a ``RealTimeClock`` to run in real time.
+    possible); pass a ``RealTimeClock`` to run in real time. ``setup`` is called
+    with the loop before it runs (to choose an assistance: agency cap, goal inference).
     """
     config = config or LoopConfig(rate_hz=robot.control_rate_hz)
     robot.reset(task, goal)
@@ -71,6 +74,8 @@ def run_scripted_trial(
         clock=clock or SimulatedClock(),
         on_tick=lambda s: participant.perceive(s.t, s.p_tcp, s.grasp_phase),
     )
+    if setup is not None:
+        setup(loop)
     stats = loop.run(duration_s=timeout_s, until=lambda s: s.grasp_phase in _FINISHED)
     final = robot.read_state()
     starts = stats.tick_starts  # each sample's t is its tick's start
