@@ -19,8 +19,10 @@ from enum import StrEnum
 from sim.grasp_phase import GraspPhase
 
 __all__ = [
+    "AlphaCap",
     "AlphaMode",
     "EventKind",
+    "GoalSource",
     "GraspPhase",
     "PerceptionAnswer",
     "SessionStage",
@@ -44,6 +46,21 @@ class AlphaMode(StrEnum):
 
     FIXED = "fixed"  # set by the protocol: alpha_initial throughout
     DIAL = "dial"  # the participant's dial, starting at alpha_initial
+
+
+class AlphaCap(StrEnum):
+    """What may lower the requested alpha in a trial (``trials.alpha_cap``)."""
+
+    NONE = "none"  # alpha is used as requested
+    #: Each tick, the largest alpha not above the requested keeping theta_d <= theta_max.
+    AGENCY_CAP = "agency_cap"
+
+
+class GoalSource(StrEnum):
+    """Where the robot's goal comes from in a trial (``trials.goal_source``)."""
+
+    KNOWN = "known"  # the trial's goal, as the paper
+    INFERRED = "inferred"  # inferred from the joystick among candidate goals
 
 
 class EventKind(StrEnum):

@@ -39,6 +39,7 @@ from typing import Any, Literal, Protocol
 
 import numpy as np
 
+from backend.control.assistance import Assistance, AssistanceError
 from backend.control.gc_watch import GcWatch
 from backend.control.loop import (
     Clock,
@@ -63,7 +64,15 @@ log = logging.getLogger(__name__)
 
 #: Live figures hidden from a blind experimenter: alpha, and what it could be read from
 #: (the blend a_out of a_user and a_robot, and their angle theta_d).
-BLINDED_LIVE_FIELDS = ("alpha", "a_user", "a_robot", "a_out", "theta_d_rad")
+BLINDED_LIVE_FIELDS = (
+    "alpha",
+    "a_user",
+    "a_robot",
+    "a_out",
+    "theta_d_rad",
+    "alpha_used",
+    "alpha_capped",
+)
 TrialStatus = Literal["ok", "aborted", "interrupted"]
 #: How close an absolute dial must be to the trial's initial alpha for the trial to start.
 DIAL_START_TOLERANCE = 0.025
@@ -122,6 +131,10 @@ class TrialStore(Protocol):
         ...
 
 
+#: The paper's arbitration: no cap on alpha, the trial's goal known to the robot.
+NO_ASSISTANCE = Assistance()
+
+
 @dataclass(frozen=True)
 class TrialSpec:
     """What the experimenter asks for: object, goal pose, and how alpha is set.
@@ -138,6 +151,8 @@ class TrialSpec:
     alpha: float = 0.5
     show_alpha: bool = True
     blind: bool = False
+    #: Beyond the paper: the agency cap on alpha, goal inference (default: neither).
+    assistance: Assistance = NO_ASSISTANCE
 
     def __post_init__(self) -> None:
         if self.task not in TASK_NAMES:
@@ -155,6 +170,12 @@ class TrialSpec:
             raise ServiceError(f"alpha must be in [0, 1], got {self.alpha!r}")
         if not isinstance(self.show_alpha, bool) or not isinstance(self.blind, bool):
             raise ServiceError("show_alpha and blind must be true or false")
+        if not isinstance(self.assistance, Assistance):
+            raise ServiceError(f"assistance must be an Assistance, got {self.assistance!r}")
+        try:
+            self.assistance.check_trial_goal(self.task, self.goal)
+        except AssistanceError as exc:
+            raise ServiceError(str(exc)) from None
 
 
 class _GatedInput:
@@ -495,6 +516,7 @@ class ControlService:
                     "goal": spec.goal,
                     "alpha_mode": spec.alpha_mode,
                     "alpha": spec.alpha,
+                    "assistance": spec.assistance.columns(),
                     "armed_s": self.clock.now() - armed.armed_t,
                     "before_start_samples": len(pre),
                     "dial": {
@@ -600,6 +622,12 @@ class ControlService:
         self._setup_scene(spec.task, spec.goal)
         fixed = spec.alpha if spec.alpha_mode == AlphaMode.FIXED else None
         self.loop.set_alpha_mode(fixed, spec.alpha)
+        assistance = spec.assistance
+        self.loop.set_agency_cap(assistance.theta_max_rad if assistance.capped else None)
+        self.loop.set_goal_inference(
+            assistance.candidate_positions() if assistance.inferred else None,
+            assistance.inference_config(),
+        )
         if fixed is None:
             self.hub.reset_dial(spec.alpha)
         self.alpha_shown, self.blind = spec.show_alpha, spec.blind
@@ -889,6 +917,7 @@ class ControlService:
                 "show_alpha": trial.spec.show_alpha,
                 "elapsed_s": self.clock.now() - trial.started_t,
                 "theta_d_mean_rad": trial.theta_sum / trial.theta_n if trial.theta_n else None,
+                "assistance": trial.spec.assistance.columns(),
             },
             "driver": self.hub.driver,
             "estop": self.loop.halted,
@@ -921,6 +950,12 @@ class ControlService:
                 goal_distance_m=goal_distance,
                 at_goal=goal_distance <= self.loop.config.goal_tol,
                 grasp_refused=self._recent_grasp_refusal(s.t),
+                alpha_used=s.alpha if s.alpha_used is None else s.alpha_used,
+                alpha_capped=s.alpha_capped,
+                # Goal inference's belief: the experimenter's view only (the participant's
+                # display is built elsewhere and never shows it).
+                goal_posterior=[round(p, 4) for p in s.goal_posterior],
+                goal_inferred=s.goal_inferred,
             )
         if self.blind:  # every figure alpha could be read from, not alpha alone
             out.update(dict.fromkeys(BLINDED_LIVE_FIELDS))

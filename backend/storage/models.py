@@ -51,8 +51,10 @@ from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
 from backend.storage.measures import CHANGE_PAUSE_S, PERCEPTIBLE_RANGE
 from backend.vocabulary import (
+    AlphaCap,
     AlphaMode,
     EventKind,
+    GoalSource,
     GraspPhase,
     SessionStage,
     SessionStatus,
@@ -402,6 +404,59 @@ class Trial(Base):
             )
         ),
     )
+    # The assistance options added by migration 0006 (beyond the paper): the agency cap
+    # on alpha and goal inference. A trial recorded before has the defaults (none, known).
+    alpha_cap: Mapped[str] = mapped_column(
+        String(16),
+        default=AlphaCap.NONE,
+        server_default=AlphaCap.NONE.value,
+        info=_doc(
+            doc=(
+                "what may lower the requested alpha: none, or agency_cap (each tick the "
+                "largest alpha not above the requested keeping theta_d <= theta_max_rad; "
+                "samples.alpha_used is what ran)"
+            ),
+            values=AlphaCap,
+        ),
+    )
+    theta_max_rad: Mapped[float | None] = mapped_column(
+        Double,
+        nullable=True,
+        info=_doc(doc="the agency cap's bound on theta_d; empty without the cap", unit="rad"),
+    )
+    goal_source: Mapped[str] = mapped_column(
+        String(16),
+        default=GoalSource.KNOWN,
+        server_default=GoalSource.KNOWN.value,
+        info=_doc(
+            doc=(
+                "where the robot's goal came from: known (the trial's goal, as the paper) "
+                "or inferred from the joystick among goal_candidates"
+            ),
+            values=GoalSource,
+        ),
+    )
+    goal_candidates: Mapped[str | None] = mapped_column(
+        String(200),
+        nullable=True,
+        info=_doc(
+            doc=(
+                "the candidate goals of goal inference as task/goal names separated by "
+                "spaces, in the order of samples.goal_posterior_1..3; empty when known"
+            )
+        ),
+    )
+    goal_threshold: Mapped[float | None] = mapped_column(
+        Double,
+        nullable=True,
+        info=_doc(
+            doc=(
+                "posterior the most likely candidate must pass before the robot assists"
+                " toward it; empty when the goal is known"
+            ),
+            unit="1",
+        ),
+    )
 
 
 def _fn(*, info: dict[str, Any]) -> Mapped[float | None]:
@@ -656,6 +711,51 @@ class SampleRow(Base):
             ),
             unit="m/s",
         )
+    )
+    # Appended by migration 0006 (assistance beyond the paper).
+    alpha_used: Mapped[float | None] = _fn(
+        info=_doc(
+            doc=(
+                "alpha Eq. 1 ran with: the requested alpha (column alpha), or lower where "
+                "the agency cap bound; empty in samples recorded before migration 0006"
+            ),
+            unit="1",
+        )
+    )
+    alpha_capped: Mapped[bool] = mapped_column(
+        Boolean,
+        nullable=False,
+        default=False,
+        server_default=false(),
+        info=_doc(doc="the agency cap bound: alpha_used is below the requested alpha"),
+    )
+    goal_posterior_1: Mapped[float | None] = _fn(
+        info=_doc(
+            doc=(
+                "goal inference: posterior of the trial's first candidate goal "
+                "(trials.goal_candidates); empty when the goal is known"
+            ),
+            unit="1",
+        )
+    )
+    goal_posterior_2: Mapped[float | None] = _fn(
+        info=_doc(doc="goal inference: posterior of the second candidate goal", unit="1")
+    )
+    goal_posterior_3: Mapped[float | None] = _fn(
+        info=_doc(
+            doc="goal inference: posterior of the third candidate goal; empty with two",
+            unit="1",
+        )
+    )
+    goal_inferred: Mapped[int | None] = mapped_column(
+        Integer,
+        nullable=True,
+        info=_doc(
+            doc=(
+                "goal inference: the candidate (1-3) the robot assisted toward; empty while "
+                "none passed the threshold (a_robot zero) or when the goal is known"
+            )
+        ),
     )
 
 

@@ -26,11 +26,27 @@ from sqlalchemy.orm import Session
 
 from backend.storage.measures import TrialMeasures, TrialMetrics
 from backend.storage.models import ALPHA_MODES, TRIAL_STATUSES, Event, SampleRow, Trial
-from backend.vocabulary import AlphaMode, EventKind, GraspPhase, TrialStatus, checked
+from backend.vocabulary import (
+    AlphaCap,
+    AlphaMode,
+    EventKind,
+    GoalSource,
+    GraspPhase,
+    TrialStatus,
+    checked,
+)
 
 log = logging.getLogger(__name__)
 
 #: The columns of ``trials`` a study trial sets at its start (the plan's coordinates).
+#: The trial columns of the assistance options (``backend.control.assistance``).
+ASSISTANCE_TRIAL_FIELDS: tuple[str, ...] = (
+    "alpha_cap",
+    "theta_max_rad",
+    "goal_source",
+    "goal_candidates",
+    "goal_threshold",
+)
 STUDY_TRIAL_FIELDS: tuple[str, ...] = (
     "session_id",
     "phase",
@@ -84,6 +100,7 @@ class Repository:
         robot: str,
         settings: Mapping[str, Any] | None = None,
         study: Mapping[str, Any] | None = None,
+        assistance: Mapping[str, Any] | None = None,
         started_at: dt.datetime | None = None,
     ) -> int:
         """Insert a running trial and commit; return its id.
@@ -91,11 +108,23 @@ class Repository:
         ``alpha_mode`` is ``'fixed'`` or ``'dial'``; ``alpha_initial`` in
         [0, 1]; ``control_rate_hz`` in Hz; ``settings`` is the JSON of every
         setting in force; ``started_at`` (UTC) defaults to now. ``study`` holds
-        the plan's coordinates of a study trial (``STUDY_TRIAL_FIELDS``).
+        the plan's coordinates of a study trial (``STUDY_TRIAL_FIELDS``);
+        ``assistance`` the assistance options that ran (``ASSISTANCE_TRIAL_FIELDS``:
+        ``backend.control.assistance.Assistance.columns``), the paper's when absent.
         """
         unknown = set(study or {}) - set(STUDY_TRIAL_FIELDS)
         if unknown:
             raise ValueError(f"unknown study fields {sorted(unknown)}; known: {STUDY_TRIAL_FIELDS}")
+        unknown = set(assistance or {}) - set(ASSISTANCE_TRIAL_FIELDS)
+        if unknown:
+            raise ValueError(
+                f"unknown assistance fields {sorted(unknown)}; known: {ASSISTANCE_TRIAL_FIELDS}"
+            )
+        assist = dict(assistance or {})
+        if "alpha_cap" in assist:
+            assist["alpha_cap"] = checked(AlphaCap, assist["alpha_cap"])
+        if "goal_source" in assist:
+            assist["goal_source"] = checked(GoalSource, assist["goal_source"])
         if alpha_mode not in ALPHA_MODES:
             raise ValueError(f"alpha_mode must be one of {ALPHA_MODES}, got {alpha_mode!r}")
         if not 0.0 <= alpha_initial <= 1.0:
@@ -111,6 +140,7 @@ class Repository:
             "robot": robot,
             "settings": dict(settings or {}),
             **dict(study or {}),
+            **assist,
             "started_at": _aware(started_at),
             "status": TrialStatus.RUNNING,
         }

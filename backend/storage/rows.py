@@ -30,6 +30,8 @@ _FLOAT_COLUMNS = frozenset(
         "goal_limited",
         "estop",
         "before_start",
+        "alpha_capped",
+        "goal_inferred",
     )
 )
 
@@ -38,9 +40,21 @@ _N_COLUMNS = len(SAMPLE_COLUMNS)
 #: The four velocity vectors (12 floats) and the arm's state (p, quat, q, dq, gripper: 22 floats).
 _VEC = slice(SAMPLE_COLUMNS.index("a_user_x"), SAMPLE_COLUMNS.index("v_sent_z") + 1)
 _BODY = slice(SAMPLE_COLUMNS.index("p_tcp_x"), SAMPLE_COLUMNS.index("gripper_opening") + 1)
-#: The measured TCP velocity (3 floats), appended by a later migration: the last columns.
+#: The measured TCP velocity (3 floats), appended by migration 0005.
 _MEASURED = slice(SAMPLE_COLUMNS.index("v_measured_x"), SAMPLE_COLUMNS.index("v_measured_z") + 1)
-assert _MEASURED.stop == len(SAMPLE_COLUMNS)
+#: The assistance's columns, appended by migration 0006: the last ones.
+_ASSIST_FIRST = SAMPLE_COLUMNS.index("alpha_used")
+assert _MEASURED.stop == _ASSIST_FIRST
+assert SAMPLE_COLUMNS[_ASSIST_FIRST:] == (
+    "alpha_used",
+    "alpha_capped",
+    "goal_posterior_1",
+    "goal_posterior_2",
+    "goal_posterior_3",
+    "goal_inferred",
+)
+#: Goal inference's posterior columns (one per candidate, NULL beyond the trial's count).
+_N_GOALS = 3
 assert _VEC.stop == SAMPLE_COLUMNS.index("theta_d")
 
 
@@ -59,6 +73,13 @@ def sample_row(trial_id: int, s: Sample) -> tuple[Any, ...]:
     jx, jy, jt = float(s.joy_x), float(s.joy_y), float(s.joy_twist)
     theta = float(s.theta_d)
     age = float(s.input_age)
+    alpha_used = alpha if s.alpha_used is None else float(s.alpha_used)
+    posterior = [float(p) for p in s.goal_posterior]
+    if len(posterior) > _N_GOALS:
+        raise ValueError(
+            f"sample {s.tick} has a posterior over {len(posterior)} goals; at most {_N_GOALS}"
+        )
+    goal_inferred = None if s.goal_inferred is None else int(s.goal_inferred) + 1
     row = (
         trial_id,
         int(s.tick),
@@ -87,6 +108,11 @@ def sample_row(trial_id: int, s: Sample) -> tuple[Any, ...]:
         bool(s.estop),
         bool(s.before_start),
         *s.v_measured.tolist(),
+        alpha_used,
+        bool(s.alpha_capped),
+        *posterior,
+        *(None,) * (_N_GOALS - len(posterior)),
+        goal_inferred,
     )
     if len(row) != _N_COLUMNS:
         raise ValueError(
@@ -96,7 +122,16 @@ def sample_row(trial_id: int, s: Sample) -> tuple[Any, ...]:
     # One sum tells whether any value is NaN or infinite (a false alarm from an
     # overflowing sum only costs the slow path, which is exact).
     if math.isfinite(
-        t + alpha + jx + jy + jt + sum(row[_VEC]) + sum(row[_BODY]) + sum(row[_MEASURED])
+        t
+        + alpha
+        + jx
+        + jy
+        + jt
+        + alpha_used
+        + sum(posterior)
+        + sum(row[_VEC])
+        + sum(row[_BODY])
+        + sum(row[_MEASURED])
     ):
         return row
     return tuple(

@@ -48,6 +48,12 @@ class TrialSpecLike(Protocol):
     def alpha(self) -> float: ...
 
 
+def _assistance_columns(spec: TrialSpecLike) -> dict[str, Any] | None:
+    """The trial columns of ``spec``'s assistance options, if it carries any."""
+    assistance = getattr(spec, "assistance", None)
+    return None if assistance is None else dict(assistance.columns())
+
+
 class StorageError(RuntimeError):
     """The database cannot be used as it is; the message says why."""
 
@@ -136,6 +142,7 @@ class DatabaseTrialStore:
             robot=robot,
             settings=settings,
             study=study,
+            assistance=_assistance_columns(spec),
         )
 
     def recorder_for(self, trial_id: int) -> Recorder:

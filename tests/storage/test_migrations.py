@@ -24,8 +24,8 @@ from backend.storage.models import Base
 HEAD = ScriptDirectory.from_config(alembic_config()).get_current_head()
 
 
-def test_there_is_one_head_and_it_is_the_measured_velocity_revision():
-    assert HEAD == "0005"
+def test_there_is_one_head_and_it_is_the_assistance_options_revision():
+    assert HEAD == "0006"
 
 
 def test_upgrade_from_empty_to_head_gives_the_models_schema(db_url):
@@ -296,8 +296,8 @@ def test_upgrade_from_0004_keeps_samples_with_null_measured_velocity_and_downgra
                     ),
                     {"tick": tick},
                 )
-        upgrade(engine)
-        assert current_revision(engine) == HEAD
+        upgrade(engine, "0005")
+        assert current_revision(engine) == "0005"
         columns = [c["name"] for c in inspect(engine).get_columns("samples")]
         assert columns[-3:] == ["v_measured_x", "v_measured_y", "v_measured_z"]
         with engine.connect() as conn:
@@ -310,5 +310,58 @@ def test_upgrade_from_0004_keeps_samples_with_null_measured_velocity_and_downgra
         assert "v_measured_x" not in columns
         with engine.connect() as conn:
             assert conn.execute(text("SELECT count(*) FROM samples")).scalar_one() == 3
+    finally:
+        engine.dispose()
+
+
+def test_upgrade_from_0005_gives_old_trials_the_papers_assistance_and_downgrades(db_url):
+    """0006 appends the assistance columns: old trials read as no cap and a known goal."""
+    upgrade(db_url, "0005")
+    engine = make_engine(db_url)
+    try:
+        with engine.begin() as conn:
+            conn.execute(
+                text(
+                    "INSERT INTO trials (id, task, goal, alpha_mode, alpha_initial, "
+                    "control_rate_hz, robot, settings, started_at, status) VALUES "
+                    "(1, 'cylinder', 'near', 'dial', 0.5, 500, 'twin', '{}', "
+                    "'2026-01-01 00:00:00', 'ok')"
+                )
+            )
+            for tick in range(3):
+                conn.execute(
+                    text(
+                        "INSERT INTO samples (trial_id, tick, alpha, grasp_button, "
+                        "grasp_phase, stale_input, speed_limited, workspace_limited, "
+                        "goal_limited, estop) VALUES (1, :tick, 0.5, false, 'idle', false, "
+                        "false, false, false, false)"
+                    ),
+                    {"tick": tick},
+                )
+        upgrade(engine)
+        assert current_revision(engine) == HEAD
+        with engine.connect() as conn:
+            trial = conn.execute(
+                text(
+                    "SELECT alpha_cap, theta_max_rad, goal_source, goal_candidates, "
+                    "goal_threshold FROM trials"
+                )
+            ).one()
+            samples = conn.execute(
+                text(
+                    "SELECT alpha, alpha_used, alpha_capped, goal_posterior_1, goal_inferred "
+                    "FROM samples"
+                )
+            ).all()
+        assert tuple(trial) == ("none", None, "known", None, None)
+        assert [(r[0], r[1], bool(r[2]), r[3], r[4]) for r in samples] == [
+            (0.5, None, False, None, None)
+        ] * 3
+        downgrade(engine, "0005")
+        assert "alpha_cap" not in [c["name"] for c in inspect(engine).get_columns("trials")]
+        assert "alpha_used" not in [c["name"] for c in inspect(engine).get_columns("samples")]
+        with engine.connect() as conn:
+            assert conn.execute(text("SELECT count(*) FROM samples")).scalar_one() == 3
+            assert conn.execute(text("SELECT count(*) FROM trials")).scalar_one() == 1
     finally:
         engine.dispose()
