@@ -45,6 +45,12 @@ def test_samples_in_equal_samples_out_exactly(engine):
             x = AWKWARD_FLOATS[i]
             over["p_tcp"] = np.array([x, -x, x / 3])
             over["t"] = x
+        if i % 3 == 1:  # the agency cap bound and goal inference ran (2 or 3 candidates)
+            over["alpha_used"] = 0.5 * float(rng.uniform())
+            over["alpha_capped"] = True
+            post = rng.dirichlet(np.ones(2 + i % 2))
+            over["goal_posterior"] = tuple(float(p) for p in post)
+            over["goal_inferred"] = None if i % 5 == 0 else int(np.argmax(post))
         samples.append(make_sample(i, rng, **over))
     with SampleWriter(engine) as writer:
         rec = writer.recorder_for(trial_id)
@@ -69,6 +75,11 @@ def test_samples_in_equal_samples_out_exactly(engine):
         assert got["theta_d"] is None if math.isnan(s.theta_d) else got["theta_d"] == s.theta_d
         assert got["input_age"] is None if math.isinf(s.input_age) else got["input_age"] > 0
         assert got["grasp_button"] is bool(s.grasp_button)
+        assert got["alpha_used"] == (s.alpha if s.alpha_used is None else s.alpha_used)
+        assert got["alpha_capped"] is s.alpha_capped
+        posterior = [got[f"goal_posterior_{k}"] for k in (1, 2, 3)]
+        assert posterior == [*s.goal_posterior, *[None] * (3 - len(s.goal_posterior))]
+        assert got["goal_inferred"] == (None if s.goal_inferred is None else s.goal_inferred + 1)
 
 
 def test_any_other_non_finite_float_is_stored_as_null(engine):
