@@ -107,6 +107,15 @@ class ParticipantCreate(Strict):
         None, ge=0, le=2**53 - 1, description="the plan's seed (default: drawn at random)"
     )
     notes: str = Field("", max_length=2000, description="the experimenter's notes")
+    agency_cap_theta_max_deg: float | None = Field(
+        None,
+        gt=0.0,
+        le=180.0,
+        description=(
+            "run the final training and the preference study under the agency cap with "
+            "this theta_max (degrees); default: the paper's protocol, no cap"
+        ),
+    )
 
 
 class SessionCreate(Strict):

@@ -11,6 +11,7 @@ registered by the app, turns every ``StudyError`` into its status and message).
 
 from __future__ import annotations
 
+import math
 from typing import Annotated, Any
 
 import segno
@@ -21,7 +22,9 @@ from backend.api.access import bearer, require_experimenter
 from backend.api.routes import RuntimeDep
 from backend.api.schemas import ParticipantCreate, SessionAction, SessionCreate, TabletAnswers
 from backend.config import is_loopback
+from backend.study.plan import PlanOptions
 from backend.study.service import StudyError
+from backend.vocabulary import AlphaCap
 
 router = APIRouter(prefix="/api", dependencies=[Depends(require_experimenter)])
 tablet = APIRouter(prefix="/api/tablet")
@@ -37,7 +40,13 @@ async def study_error_handler(request: Request, exc: Exception) -> JSONResponse:
 @router.post("/participants", status_code=status.HTTP_201_CREATED)
 def enrol(body: ParticipantCreate, rt: RuntimeDep) -> dict[str, Any]:
     """Enrol a participant; the plan is drawn from the seed and stored now."""
-    return rt.study.enrol(body.code, body.seed, body.notes)
+    options = None
+    if body.agency_cap_theta_max_deg is not None:
+        options = PlanOptions(
+            preference_alpha_cap=AlphaCap.AGENCY_CAP,
+            preference_theta_max_rad=math.radians(body.agency_cap_theta_max_deg),
+        )
+    return rt.study.enrol(body.code, body.seed, body.notes, options)
 
 
 @router.get("/participants")

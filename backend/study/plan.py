@@ -31,17 +31,24 @@ The protocol (paper, "Study design"), with the choices the paper leaves open:
   order (4 trials), dial on from 0.5.
 - ``preference``: both tasks at both poses twice, in random order (8 recorded
   trials), dial on from 0.5.
+
+Beyond the paper, ``PlanOptions`` lets a protocol run the final training and
+the preference study under the agency cap (``alpha_cap = agency_cap`` with
+``theta_max_rad``: the dial's alpha is lowered where it would turn the arm more
+than theta_max away from the joystick). The random draws do not depend on the
+options: the same seed gives the same order under either condition.
 """
 
 from __future__ import annotations
 
 import hashlib
+import math
 from collections.abc import Sequence
 from typing import Any, Final, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from backend.vocabulary import AlphaMode, PerceptionAnswer, StudyPhase
+from backend.vocabulary import AlphaCap, AlphaMode, PerceptionAnswer, StudyPhase
 
 GENERATOR: Final = "soalab.paper_protocol"
 PLAN_VERSION: Final = 1
@@ -101,6 +108,8 @@ class Step(BaseModel):
     round: int | None = Field(None, description="perception round, 1-5")
     pair_position: int | None = Field(None, description="1 or 2: first or second trial of a round")
     delta: float | None = Field(None, description="perception round's |alpha_1 - alpha_2|")
+    alpha_cap: AlphaCap = Field(AlphaCap.NONE, description="what may lower the requested alpha")
+    theta_max_rad: float | None = Field(None, description="the agency cap's bound (rad)")
     # Survey steps.
     instruments: tuple[str, ...] = Field(
         (), description="instrument ids, one screen each, in order"
@@ -139,6 +148,23 @@ class Condition(BaseModel):
     goal: str
 
 
+class PlanOptions(BaseModel):
+    """A protocol's choices beyond the paper (the default is the paper's protocol)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    #: The final training and the preference study under the agency cap, or not.
+    preference_alpha_cap: AlphaCap = AlphaCap.NONE
+    #: The agency cap's theta_max (rad, in (0, pi]); set exactly when the cap is.
+    preference_theta_max_rad: float | None = Field(None, gt=0.0, le=math.pi)
+
+    def model_post_init(self, context: Any, /) -> None:
+        """The cap and its theta_max come together."""
+        capped = self.preference_alpha_cap == AlphaCap.AGENCY_CAP
+        if capped != (self.preference_theta_max_rad is not None):
+            raise ValueError("the agency cap needs preference_theta_max_rad, and only it")
+
+
 class Plan(BaseModel):
     """A participant's whole protocol; ``steps`` is what the runner walks."""
 
@@ -151,6 +177,7 @@ class Plan(BaseModel):
     final_training: tuple[Condition, ...]
     preference_trials: tuple[Condition, ...]
     steps: tuple[Step, ...]
+    options: PlanOptions = PlanOptions()
 
     def step(self, step_id: str) -> Step:
         """The step called ``step_id`` (KeyError if none)."""
@@ -225,9 +252,10 @@ def check_seed(seed: int) -> int:
     return seed
 
 
-def draw_plan(seed: int) -> Plan:
-    """The plan a participant with ``seed`` gets (a pure function of the seed)."""
+def draw_plan(seed: int, options: PlanOptions | None = None) -> Plan:
+    """The plan a participant with ``seed`` gets (a pure function of the seed and options)."""
     check_seed(seed)
+    options = options or PlanOptions()
     draws = _Draws(seed)
     rounds = draw_perception_rounds(draws)
     final = tuple(Condition(task=t, goal=g) for t, g in draws.shuffled(CONDITIONS))
@@ -237,8 +265,8 @@ def draw_plan(seed: int) -> Plan:
     _teleop_training(steps)
     _assist_training(steps)
     _perception(steps, rounds)
-    _final_training(steps, final)
-    _preference(steps, preference)
+    _final_training(steps, final, options)
+    _preference(steps, preference, options)
     return Plan(
         generator=GENERATOR,
         plan_version=PLAN_VERSION,
@@ -247,6 +275,7 @@ def draw_plan(seed: int) -> Plan:
         final_training=final,
         preference_trials=preference,
         steps=tuple(steps.items),
+        options=options,
     )
 
 
@@ -460,7 +489,15 @@ def _perception(steps: _Steps, rounds: Sequence[PerceptionRound]) -> None:
         )
 
 
-def _final_training(steps: _Steps, conditions: Sequence[Condition]) -> None:
+def _assistance(options: PlanOptions) -> dict[str, Any]:
+    """The assistance fields of the final training's and the preference study's trials."""
+    return {
+        "alpha_cap": options.preference_alpha_cap,
+        "theta_max_rad": options.preference_theta_max_rad,
+    }
+
+
+def _final_training(steps: _Steps, conditions: Sequence[Condition], options: PlanOptions) -> None:
     steps.add(
         id="final_training/intro",
         phase=StudyPhase.FINAL_TRAINING,
@@ -478,10 +515,11 @@ def _final_training(steps: _Steps, conditions: Sequence[Condition]) -> None:
             alpha_mode=AlphaMode.DIAL,
             alpha=DIAL_START,
             show_alpha=True,
+            **_assistance(options),
         )
 
 
-def _preference(steps: _Steps, conditions: Sequence[Condition]) -> None:
+def _preference(steps: _Steps, conditions: Sequence[Condition], options: PlanOptions) -> None:
     steps.add(
         id="preference/intro",
         phase=StudyPhase.PREFERENCE,
@@ -500,4 +538,5 @@ def _preference(steps: _Steps, conditions: Sequence[Condition]) -> None:
             alpha=DIAL_START,
             show_alpha=True,
             data_collection=True,
+            **_assistance(options),
         )

@@ -38,10 +38,20 @@ from typing import Any, Final
 
 from sqlalchemy.exc import IntegrityError
 
+from backend.control.assistance import Assistance
 from backend.control.service import ControlService, DialNotAtStartError, ServiceError, TrialSpec
 from backend.study import runner
 from backend.study.instruments import INSTRUMENTS, AnswerError, score, validate_answers
-from backend.study.plan import MAX_SEED, PHASES, Plan, PlanError, Step, draw_plan, load_plan
+from backend.study.plan import (
+    MAX_SEED,
+    PHASES,
+    Plan,
+    PlanError,
+    PlanOptions,
+    Step,
+    draw_plan,
+    load_plan,
+)
 from backend.study.runner import Action, SessionState, TransitionError
 from backend.study.store import (
     Answer,
@@ -183,8 +193,17 @@ class StudyService:
 
     # -- participants -----------------------------------------------------------------------
 
-    def enrol(self, code: str, seed: int | None = None, notes: str = "") -> dict[str, Any]:
-        """Enrol a participant under a pseudonymous ``code``; the plan is drawn and stored now."""
+    def enrol(
+        self,
+        code: str,
+        seed: int | None = None,
+        notes: str = "",
+        options: PlanOptions | None = None,
+    ) -> dict[str, Any]:
+        """Enrol a participant under a pseudonymous ``code``; the plan is drawn and stored now.
+
+        ``options``: the protocol's choices beyond the paper (the agency cap).
+        """
         code = code.strip()
         if not code or len(code) > CODE_MAX_LEN or not set(code) <= CODE_CHARS:
             raise InvalidError(
@@ -196,7 +215,7 @@ class StudyService:
         if seed is None:
             seed = secrets.randbelow(MAX_SEED + 1)
         try:
-            plan = draw_plan(seed)
+            plan = draw_plan(seed, options)
         except PlanError as exc:
             raise InvalidError(str(exc)) from exc
         try:
@@ -396,6 +415,7 @@ class StudyService:
             step.alpha,
             show_alpha=step.show_alpha,
             blind=is_blind(step, state),
+            assistance=Assistance(alpha_cap=step.alpha_cap, theta_max_rad=step.theta_max_rad),
         )
 
     def _waits_for_start(self, step: Step | None, state: SessionState) -> bool:

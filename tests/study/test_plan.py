@@ -418,3 +418,43 @@ def test_golden_plans(seed: int):
     assert [(c.task, c.goal) for c in plan.final_training] == golden["final"]
     assert [(c.task, c.goal) for c in plan.preference_trials] == golden["preference"]
     assert len(plan.steps) == 43
+
+
+# --- the agency cap as a protocol option --------------------------------------------------
+
+
+def test_the_agency_cap_option_caps_the_final_training_and_preference_trials_only():
+    import math  # noqa: PLC0415
+
+    from backend.study.plan import PlanOptions  # noqa: PLC0415
+
+    theta = math.radians(30)
+    options = PlanOptions(preference_alpha_cap="agency_cap", preference_theta_max_rad=theta)
+    capped, paper = draw_plan(7, options), draw_plan(7)
+    # the same draws: only the condition differs
+    assert capped.preference_trials == paper.preference_trials
+    assert [s.id for s in capped.steps] == [s.id for s in paper.steps]
+    for step in capped.steps:
+        if step.kind == "trial" and step.phase in ("final_training", "preference"):
+            assert (step.alpha_cap, step.theta_max_rad) == ("agency_cap", theta)
+        else:
+            assert (step.alpha_cap, step.theta_max_rad) == ("none", None)
+    assert all(s.alpha_cap == "none" for s in paper.steps)
+    assert load_plan(capped.to_json_dict()) == capped
+
+
+def test_a_plan_stored_before_the_options_existed_still_loads_as_the_papers():
+    data = draw_plan(3).to_json_dict()
+    del data["options"]
+    for step in data["steps"]:
+        del step["alpha_cap"], step["theta_max_rad"]
+    assert load_plan(data) == draw_plan(3)
+
+
+def test_an_agency_cap_without_theta_max_is_refused():
+    from backend.study.plan import PlanOptions  # noqa: PLC0415
+
+    with pytest.raises(ValueError, match="theta_max"):
+        PlanOptions(preference_alpha_cap="agency_cap")
+    with pytest.raises(ValueError, match="theta_max"):
+        PlanOptions(preference_theta_max_rad=0.5)
