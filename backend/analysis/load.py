@@ -88,6 +88,9 @@ OPTIONAL_COLUMNS: Final[dict[str, tuple[str, ...]]] = {
         "alpha_max",
         "alpha_final",
         "alpha_perceptible_change",
+        # The assistance that ran (beyond the paper): a condition of its own.
+        "alpha_cap",
+        "theta_max_rad",
     ),
 }
 

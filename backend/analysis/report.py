@@ -189,5 +189,25 @@ def render(
     parts.append(_img(figures.get("rq6_changes"), "RQ6 changes per trial"))
     hist = r6["changes_per_trial_hist"]
     parts.append(_table(pd.DataFrame([hist], index=["trials"]), index=True))
+    others = results.get("preference_conditions") or {}
+    if others:
+        parts.append("<h2>RQ5 and RQ6 under other assistance conditions</h2>")
+        parts.append(
+            "<p>Recorded preference trials that ran under another assistance (the agency "
+            "cap lowers the dial's α where the arm would turn more than θmax from the "
+            "joystick) are not pooled with the paper's: each condition on its own.</p>"
+        )
+    for label, res in others.items():
+        c5, c6 = res["rq5"], res["rq6"]
+        parts.append(f"<h3>{html.escape(label)}</h3>")
+        parts.append(_nodata(c5.get("reason")))
+        parts.append(
+            f"<p>{c5['trials']} trials: mean α within 0.05 of 0.5: "
+            f"{_pct(c5['share_near_half'])}; at least 0.95: {_pct(c5['share_near_one'])}; "
+            f"exactly 0: {_pct(c5['share_at_zero'])}. α std exactly 0: "
+            f"{_pct(c6['share_std_zero'])}; std ≥ 0.1: "
+            f"{_pct(c6['share_perceptible_change'])}; changes per trial "
+            f"{html.escape(str(c6['changes_per_trial_hist']))}.</p>"
+        )
     parts.append("</body></html>")
     return "\n".join(p for p in parts if p)

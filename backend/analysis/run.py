@@ -87,6 +87,12 @@ def analyze_export(
     for name, (result, tabs) in steps:
         results[name] = result
         tables.update(tabs)
+    # Preference trials under another assistance (the agency cap): RQ5 and RQ6 again, as a
+    # condition of their own, never pooled with the paper's.
+    results["preference_conditions"] = {}
+    for condition, trials_under in sel.preference_conditions.items():
+        (r5, _), (r6, _) = rq.rq5(trials_under), rq.rq6(trials_under)
+        results["preference_conditions"][condition] = {"rq5": r5, "rq6": r6}
     results["what_was_used"] = {
         **sel.usage,
         "n": {

@@ -21,6 +21,7 @@ analysed; they are counted, not listed.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, Final
 
@@ -49,7 +50,10 @@ class Selection:
       with the trial's ``alpha``.
     - ``soa_points``: one row per (session, round) with all four items answered:
       ``soa_mean``, ``alpha``, the rated trial's measures.
-    - ``preference``: the accepted recorded preference trials.
+    - ``preference``: the accepted recorded preference trials under the paper's
+      arbitration (no agency cap; every trial of an export without ``alpha_cap``).
+    - ``preference_conditions``: those under another assistance, by condition label
+      (``agency_cap, theta_max 20°``): each is reported as its own condition.
     - ``left_out``: analysed-phase trials not used, with ``reason``.
     - ``usage``: the "what was used" summary (JSON-ready).
     """
@@ -58,8 +62,33 @@ class Selection:
     soa: pd.DataFrame
     soa_points: pd.DataFrame
     preference: pd.DataFrame
+    preference_conditions: dict[str, pd.DataFrame]
     left_out: pd.DataFrame
     usage: dict[str, Any]
+
+
+#: The condition label of the paper's arbitration.
+PAPER_CONDITION: Final = "paper"
+
+
+def assistance_condition(trials: pd.DataFrame) -> pd.Series:
+    """Each trial's assistance condition: ``paper``, or ``agency_cap, theta_max N°``."""
+    if "alpha_cap" not in trials.columns:
+        return pd.Series(PAPER_CONDITION, index=trials.index, dtype=object)
+    cap = trials["alpha_cap"].astype(object).where(trials["alpha_cap"].notna(), "none")
+    cap = cap.astype(str).replace("", "none")
+    theta = (
+        pd.to_numeric(trials["theta_max_rad"], errors="coerce")
+        if "theta_max_rad" in trials.columns
+        else pd.Series(math.nan, index=trials.index)
+    )
+    labels = [
+        PAPER_CONDITION
+        if c == "none"
+        else (f"{c}, theta_max {math.degrees(th):.4g}°" if math.isfinite(th) else c)
+        for c, th in zip(cap, theta.astype(float), strict=True)
+    ]
+    return pd.Series(labels, index=trials.index, dtype=object)
 
 
 def _flag(series: pd.Series) -> pd.Series:
@@ -130,15 +159,21 @@ def select(export: Export) -> Selection:
             points[column] = points["trial_id"].map(by_id[column])
     points = points.sort_values(["session_id", "round"]).reset_index(drop=True)
 
-    preference = accepted[
+    recorded = accepted[
         (accepted["phase"] == "preference") & _flag(accepted["data_collection"])
     ].sort_values("id")
+    condition = assistance_condition(recorded)
+    preference = recorded[condition == PAPER_CONDITION]
+    preference_conditions = {
+        str(label): recorded[condition == label]
+        for label in sorted(set(condition) - {PAPER_CONDITION})
+    }
 
     sessions = export["sessions"]
     used_codes = (
         set(answered["participant_code"].dropna())
         | set(soa["participant_code"].dropna())
-        | set(preference["participant_code"].dropna())
+        | set(recorded["participant_code"].dropna())
     )
     reasons = left_out["reason"].value_counts()
     usage: dict[str, Any] = {
@@ -172,12 +207,16 @@ def select(export: Export) -> Selection:
             "used": len(points),
         },
         "preference_trials": len(preference),
+        "preference_trials_other_conditions": {
+            label: len(df) for label, df in preference_conditions.items()
+        },
     }
     return Selection(
         perception=answered,
         soa=soa,
         soa_points=points,
         preference=preference,
+        preference_conditions=preference_conditions,
         left_out=left_out,
         usage=usage,
     )
