@@ -376,6 +376,11 @@ class ControlLoop:
         self._goal_posterior = uniform_posterior(len(goals))
 
     @property
+    def goal_candidates(self) -> tuple[Vec3, ...] | None:
+        """Goal inference's candidate goals (m, base frame), or None when it is off."""
+        return self._goal_candidates3
+
+    @property
     def goal_posterior(self) -> tuple[float, ...]:
         """Goal inference's current belief over the candidates (empty when it is off)."""
         return self._goal_posterior

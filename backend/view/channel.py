@@ -16,9 +16,11 @@ offset     type                    contents
 0          int64[8] header         seq, frame counter, task index (into
                                    ``sim.tasks.TASK_NAMES``; -1 unknown), nbody,
                                    show_alpha (0/1), capacity, magic, layout version
-64         float64[16]             alpha, p_tcp (3), p_goal (3), a_user (3),
-                                   a_robot (3), a_out (3): m, m/s, base frame
-192        float64[capacity, 3]    xpos: bodies' world positions (m), first nbody rows
+64         float64[28]             alpha, p_tcp (3), p_goal (3), a_user (3),
+                                   a_robot (3), a_out (3): m, m/s, base frame;
+                                   goal posterior (3), candidate goals (3 x 3, m):
+                                   goal inference, NaN where unused
+288        float64[capacity, 3]    xpos: bodies' world positions (m), first nbody rows
 ...        float64[capacity, 4]    xquat: bodies' world orientations (w, x, y, z)
 =========  ======================  ==================================================
 
@@ -46,9 +48,9 @@ log = logging.getLogger(__name__)
 FloatArray = npt.NDArray[np.float64]
 
 MAGIC = 0x534F_4156_4945_5700  # "SOAVIEW\0"
-LAYOUT_VERSION = 1
+LAYOUT_VERSION = 2
 _HEADER_LEN = 8
-_VEC_LEN = 16
+_VEC_LEN = 28
 _H_SEQ, _H_FRAME, _H_TASK, _H_NBODY, _H_SHOW, _H_CAP, _H_MAGIC, _H_VERSION = range(8)
 _V_ALPHA = 0
 _V_P_TCP = slice(1, 4)
@@ -56,6 +58,14 @@ _V_P_GOAL = slice(4, 7)
 _V_A_USER = slice(7, 10)
 _V_A_ROBOT = slice(10, 13)
 _V_A_OUT = slice(13, 16)
+_V_POSTERIOR = slice(16, 19)
+_V_CANDIDATES = slice(19, 28)
+#: Most candidate goals a frame carries (goal inference).
+MAX_CANDIDATES = 3
+_NAN_POSTERIOR = np.full(MAX_CANDIDATES, math.nan)
+_NAN_POSTERIOR.flags.writeable = False
+_NAN_CANDIDATES = np.full(3 * MAX_CANDIDATES, math.nan)
+_NAN_CANDIDATES.flags.writeable = False
 _XPOS_OFFSET = 8 * (_HEADER_LEN + _VEC_LEN)
 #: How often a reader retries when it caught a write in progress (then keeps its frame).
 READ_TRIES = 8
@@ -90,6 +100,9 @@ class ChannelFrame:
     a_out: FloatArray
     xpos: FloatArray
     xquat: FloatArray
+    #: Goal inference's posterior (3,) and candidates (3, 3) in m; NaN where unused.
+    goal_posterior: FloatArray
+    goal_candidates: FloatArray
 
 
 class FrameChannel:
@@ -204,8 +217,13 @@ class FrameChannel:
         a_user: npt.ArrayLike,
         a_robot: npt.ArrayLike,
         a_out: npt.ArrayLike,
+        goal_posterior: npt.ArrayLike = _NAN_POSTERIOR,
+        goal_candidates: npt.ArrayLike = _NAN_CANDIDATES,
     ) -> bool:
         """Publish one frame; returns whether it was written. Never blocks.
+
+        ``goal_posterior`` (3,) and ``goal_candidates`` (9,: three points, m) carry
+        goal inference's belief for the experimenter's view, NaN-padded.
 
         ``xpos`` (nbody, 3) and ``xquat`` (nbody, 4) (``MjData.xpos``/``xquat``
         themselves: they are copied); the vectors (3,). A frame with more bodies
@@ -247,6 +265,8 @@ class FrameChannel:
                 self._a_user[...] = a_user
                 self._a_robot[...] = a_robot
                 self._a_out[...] = a_out
+                vec[_V_POSTERIOR] = goal_posterior
+                vec[_V_CANDIDATES] = goal_candidates
                 header[_H_TASK] = task_index
                 header[_H_NBODY] = nbody
                 header[_H_SHOW] = 1 if show_alpha else 0
@@ -309,6 +329,8 @@ class FrameChannel:
                 a_out=values[_V_A_OUT],
                 xpos=xpos,
                 xquat=xquat,
+                goal_posterior=values[_V_POSTERIOR],
+                goal_candidates=values[_V_CANDIDATES].reshape(MAX_CANDIDATES, 3),
             )
             return self._last
         self.read_misses += 1

@@ -111,6 +111,8 @@ class ChannelFrameSource:
             a_user=read.a_user,
             a_robot=read.a_robot,
             a_out=read.a_out,
+            goal_posterior=read.goal_posterior,
+            goal_candidates=read.goal_candidates,
         )
         self._made.append((self._frame, read.frame))
         return self._frame

@@ -48,6 +48,7 @@ USER_RGB = (30, 100, 255)  # blue
 ROBOT_RGB = (30, 170, 60)  # green
 OUT_RGB = (255, 140, 0)  # orange
 GOAL_RGB = (220, 40, 200)  # magenta
+CANDIDATE_RGB = (150, 150, 150)  # grey: goal inference's candidate goals
 _POINT_TOL_M = 1e-4  # arrows and the goal marker are re-sent when they moved more than this
 _ARROW_QUAT_TOL = 1e-4  # ... or turned more than this (quaternion component)
 _ARROW_LENGTH_TOL_M = 1e-3  # an arrow's length is re-sent when it changed more than this
@@ -308,6 +309,9 @@ class ExperimenterDisplay(Display):
         self._goal_dirty = False
         self._alpha_label = "alpha: –"
         self._alpha_dirty = False
+        self._belief_label = ""
+        self._belief_dirty = False
+        self._candidates_sent = np.full((3, 3), np.nan)
         super().__init__(
             model, host=host, port=port, label=label, camera=camera, fast_poses=fast_poses
         )
@@ -342,12 +346,26 @@ class ExperimenterDisplay(Display):
             cast_shadow=False,
             visible=False,
         )
+        # Goal inference's candidates (never on the participant's display).
+        self.candidate_markers = [
+            s.add_icosphere(
+                f"/overlay/goal_candidate_{i + 1}",
+                radius=0.012,
+                color=CANDIDATE_RGB,
+                opacity=0.35,
+                cast_shadow=False,
+                visible=False,
+            )
+            for i in range(3)
+        ]
         gui = self.server.gui
         gui.add_markdown(
             f"**Arrows from the TCP** ({self.arrow_scale_s:g} m per m/s): blue a_user, "
-            "green a_robot, orange a_out. Magenta sphere: p_goal."
+            "green a_robot, orange a_out. Magenta sphere: p_goal. Grey spheres: goal "
+            "inference's candidates."
         )
         self.alpha_text = gui.add_markdown(self._alpha_label)
+        self.belief_text = gui.add_markdown(self._belief_label)
 
     def _pending(self, frame: ViewFrame) -> bool:
         dirty = self._dirty
@@ -369,7 +387,12 @@ class ExperimenterDisplay(Display):
         label = "alpha: –" if math.isnan(a) else f"alpha: **{a:.2f}**"
         self._alpha_dirty = label != self._alpha_label
         self._alpha_label = label
-        return bool(dirty) or self._goal_dirty or self._alpha_dirty
+        belief = belief_label(frame.goal_posterior)
+        self._belief_dirty = belief != self._belief_label or not np.array_equal(
+            frame.goal_candidates, self._candidates_sent, equal_nan=True
+        )
+        self._belief_label = belief
+        return bool(dirty) or self._goal_dirty or self._alpha_dirty or self._belief_dirty
 
     def _send(self, frame: ViewFrame) -> None:
         for name in self._dirty:
@@ -384,6 +407,27 @@ class ExperimenterDisplay(Display):
                 self.goal_marker.visible = finite
         if self._alpha_dirty:
             self.alpha_text.content = self._alpha_label
+        if self._belief_dirty:
+            self.belief_text.content = self._belief_label
+            for marker, point in zip(self.candidate_markers, frame.goal_candidates, strict=True):
+                finite = bool(np.isfinite(point).all())
+                if finite:
+                    marker.position = point
+                if marker.visible != finite:
+                    marker.visible = finite
+            self._candidates_sent[...] = frame.goal_candidates
+
+
+def belief_label(posterior: FloatArray) -> str:
+    """Goal inference's posterior as the experimenter's view prints it ("" when off)."""
+    values = [float(p) for p in posterior if math.isfinite(p)]
+    if not values:
+        return ""
+    best = max(range(len(values)), key=values.__getitem__)
+    cells = [
+        f"{i + 1}: **{p:.2f}**" if i == best else f"{i + 1}: {p:.2f}" for i, p in enumerate(values)
+    ]
+    return "goal posterior: " + " · ".join(cells)
 
 
 _NAN3 = (math.nan, math.nan, math.nan)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import mujoco
@@ -28,7 +28,9 @@ class ViewFrame:
     assistance level in [0, 1] (NaN when unknown); ``show_alpha`` whether the
     participant sees it. ``p_tcp`` and ``p_goal`` (3,) in m; ``a_user``,
     ``a_robot`` and ``a_out`` (3,) TCP velocities in m/s (the experimenter's
-    arrows). Treat the arrays as read-only.
+    arrows). ``goal_posterior`` (3,) and ``goal_candidates`` (3, 3) in m are goal
+    inference's belief and candidates, NaN where unused: the experimenter's view
+    draws them, the participant's never. Treat the arrays as read-only.
     """
 
     model: Any  # mujoco.MjModel (untyped module)
@@ -41,10 +43,30 @@ class ViewFrame:
     a_user: FloatArray
     a_robot: FloatArray
     a_out: FloatArray
+    goal_posterior: FloatArray = field(default_factory=lambda: np.full(3, math.nan))
+    goal_candidates: FloatArray = field(default_factory=lambda: np.full((3, 3), math.nan))
+
+
+def padded_belief(
+    posterior: tuple[float, ...], candidates: npt.ArrayLike | None
+) -> tuple[FloatArray, FloatArray]:
+    """Goal inference's posterior (3,) and candidates (3, 3), NaN-padded to three goals."""
+    post = np.full(3, math.nan)
+    cands = np.full((3, 3), math.nan)
+    if candidates is not None and posterior:
+        c = np.asarray(candidates, dtype=float).reshape(-1, 3)[:3]
+        n = min(len(c), len(posterior), 3)
+        post[:n] = posterior[:n]
+        cands[:n] = c[:n]
+    return post, cands
 
 
 def frame_from_twin(
-    twin: Any, sample: Sample | None, p_goal: npt.ArrayLike | None, show_alpha: bool
+    twin: Any,
+    sample: Sample | None,
+    p_goal: npt.ArrayLike | None,
+    show_alpha: bool,
+    goal_candidates: npt.ArrayLike | None = None,
 ) -> ViewFrame:
     """A :class:`ViewFrame` of a ``sim.twin.Twin`` now, with the control tick ``sample``.
 
@@ -54,7 +76,8 @@ def frame_from_twin(
     inside a physics step while they are copied, a frame can mix poses up to one
     timestep (2 ms) apart, which no one can see. Without a sample (no tick yet)
     alpha is NaN, the TCP is the twin's and the arrows are zero. ``p_goal`` None
-    means no goal (NaN: the marker is hidden).
+    means no goal (NaN: the marker is hidden). ``goal_candidates`` (n, 3) in m are
+    goal inference's candidates (None: off).
     """
     data: mujoco.MjData = twin.data
     model = data.model
@@ -75,6 +98,7 @@ def frame_from_twin(
             a_out=_ZERO3,
         )
     # The sample's arrays are never mutated (the loop replaces samples), so no copies.
+    posterior, candidates = padded_belief(sample.goal_posterior, goal_candidates)
     return ViewFrame(
         model=model,
         xpos=xpos,
@@ -86,4 +110,6 @@ def frame_from_twin(
         a_user=sample.a_user,
         a_robot=sample.a_robot,
         a_out=sample.a_out,
+        goal_posterior=posterior,
+        goal_candidates=candidates,
     )

@@ -37,6 +37,7 @@ from backend.control.sample import Sample
 from backend.view.channel import FrameChannel
 from backend.view.child import ViewConfig, run_view_process
 from backend.view.displays import DEFAULT_HOST, EXPERIMENTER_PORT, PARTICIPANT_PORT
+from backend.view.frame import padded_belief
 from backend.view.publisher import DEFAULT_RATE_HZ, MAX_RATE_HZ, MIN_RATE_HZ
 from sim import scene as sim_scene
 from sim.tasks import TASK_NAMES
@@ -334,6 +335,10 @@ class ViewProcess:
             if blind:  # alpha, and the arrows it could be read from
                 alpha = math.nan
                 a_user = a_robot = a_out = _ZERO3
+            posterior, candidates = padded_belief(
+                () if sample is None else sample.goal_posterior,
+                getattr(self._loop, "goal_candidates", None),
+            )
             return self.channel.write(
                 task_index=self._task_index.get(twin.task, -1),
                 xpos=data.xpos,
@@ -345,6 +350,8 @@ class ViewProcess:
                 a_user=a_user,
                 a_robot=a_robot,
                 a_out=a_out,
+                goal_posterior=posterior,
+                goal_candidates=candidates.reshape(-1),
             )
         except Exception:
             self.publish_errors += 1

@@ -69,7 +69,9 @@ class TwinFrameSource:
             and key[3] is data
         )
         if frame is None or not same:
-            frame = frame_from_twin(self.twin, sample, goal, show)
+            frame = frame_from_twin(
+                self.twin, sample, goal, show, getattr(self.loop, "goal_candidates", None)
+            )
             self._frame, self._key = frame, (sample, goal, show, data)
         return frame
 

@@ -53,6 +53,7 @@ def test_a_reader_gets_what_was_written_and_the_same_object_until_the_next_write
         assert frame.alpha == 0.25 and np.allclose(frame.p_tcp, twin.tcp_position())
         assert np.allclose(frame.p_goal, (0.79, 0.1, 0.1))
         assert np.allclose(frame.a_out, (0.05, 0.025, 0.0))
+        assert np.isnan(frame.goal_posterior).all() and np.isnan(frame.goal_candidates).all()
         twin.step(np.array([0.05, 0.0, 0.0]), 0.02)
         assert write(channel, twin, alpha=math.nan)
         newer = reader.read()
@@ -103,3 +104,28 @@ def test_attaching_to_something_else_is_refused() -> None:
     finally:
         other.close()
         other.unlink()
+
+
+def test_goal_inferences_belief_goes_through_the_channel(channel: FrameChannel, twin: Twin) -> None:
+    reader = FrameChannel.attach(channel.name)
+    try:
+        assert channel.write(
+            task_index=3,
+            xpos=twin.data.xpos,
+            xquat=twin.data.xquat,
+            alpha=0.5,
+            show_alpha=True,
+            p_tcp=twin.tcp_position(),
+            p_goal=(0.79, 0.1, 0.1),
+            a_user=(0.1, 0.0, 0.0),
+            a_robot=(0.0, 0.05, 0.0),
+            a_out=(0.05, 0.025, 0.0),
+            goal_posterior=(0.2, 0.3, 0.5),
+            goal_candidates=np.arange(9, dtype=float),
+        )
+        frame = reader.read()
+        assert frame is not None
+        assert np.array_equal(frame.goal_posterior, (0.2, 0.3, 0.5))
+        assert np.array_equal(frame.goal_candidates, np.arange(9.0).reshape(3, 3))
+    finally:
+        reader.close()

@@ -200,3 +200,36 @@ def test_a_display_that_fails_to_build_stops_its_server() -> None:
     # (The autouse fixture checks that no server thread is left running.)
     with pytest.raises(AttributeError):
         ParticipantDisplay(None, host=HOST, port=0)
+
+
+def test_goal_inference_is_drawn_for_the_experimenter_and_never_the_participant(
+    participant: ParticipantDisplay, experimenter: ExperimenterDisplay, twin: Twin
+) -> None:
+    from dataclasses import replace  # noqa: PLC0415
+
+    from backend.view.frame import padded_belief  # noqa: PLC0415
+
+    candidates = [(0.67, -0.12, 0.1), (0.67, 0.12, 0.07)]
+    posterior, points = padded_belief((0.15, 0.85), candidates)
+    frame = replace(make_frame(twin), goal_posterior=posterior, goal_candidates=points)
+    with ViserProbe(HOST, participant.port) as watcher:
+        watcher.initial_state()
+        participant.apply(frame)
+        assert experimenter.apply(frame)
+        live = watcher.read_for(0.3)
+    assert not [m for m in live if "goal" in str(m.get("name", ""))]
+    assert not [m for m in live if "posterior" in str(m.get("updates", ""))]
+    messages = browser_state(experimenter.port)
+    shown = {
+        m["name"]: m["position"]
+        for m in messages
+        if m["type"] == "SetPositionMessage" and m["name"].startswith("/overlay/goal_candidate")
+    }
+    assert close(shown["/overlay/goal_candidate_1"], candidates[0])
+    assert close(shown["/overlay/goal_candidate_2"], candidates[1])
+    assert [m.visible for m in experimenter.candidate_markers] == [True, True, False]
+    texts = [str(m.get("updates", {}).get("_markdown", "")) for m in messages]
+    assert "goal posterior: 1: 0.15 · 2: **0.85**" in texts
+    # off again: the markers hide
+    experimenter.apply(make_frame(twin, alpha=0.3))
+    assert not any(m.visible for m in experimenter.candidate_markers)
