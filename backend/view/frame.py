@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import mujoco
@@ -29,7 +29,9 @@ class ViewFrame:
     assistance level in [0, 1] (NaN when unknown); ``show_alpha`` whether the
     participant sees it. ``p_tcp`` and ``p_goal`` (3,) in m; ``a_user``,
     ``a_robot`` and ``a_out`` (3,) TCP velocities in m/s (the experimenter's
-    arrows). Treat the arrays as read-only.
+    arrows). ``goal_posterior`` (3,) and ``goal_candidates`` (3, 3) in m are goal
+    inference's belief and candidates, NaN where unused: the experimenter's view
+    draws them, the participant's never. Treat the arrays as read-only.
     """
 
     model: Any  # mujoco.MjModel (untyped module)
@@ -42,6 +44,22 @@ class ViewFrame:
     a_user: FloatArray
     a_robot: FloatArray
     a_out: FloatArray
+    goal_posterior: FloatArray = field(default_factory=lambda: np.full(3, math.nan))
+    goal_candidates: FloatArray = field(default_factory=lambda: np.full((3, 3), math.nan))
+
+
+def padded_belief(
+    posterior: tuple[float, ...], candidates: npt.ArrayLike | None
+) -> tuple[FloatArray, FloatArray]:
+    """Goal inference's posterior (3,) and candidates (3, 3), NaN-padded to three goals."""
+    post = np.full(3, math.nan)
+    cands = np.full((3, 3), math.nan)
+    if candidates is not None and posterior:
+        c = np.asarray(candidates, dtype=float).reshape(-1, 3)[:3]
+        n = min(len(c), len(posterior), 3)
+        post[:n] = posterior[:n]
+        cands[:n] = c[:n]
+    return post, cands
 
 
 def frame_from_scene(
@@ -50,11 +68,13 @@ def frame_from_scene(
     sample: Sample | None,
     p_goal: npt.ArrayLike | None,
     show_alpha: bool,
+    goal_candidates: npt.ArrayLike | None = None,
 ) -> ViewFrame:
     """A :class:`ViewFrame` of a robot's ``scene`` (``model`` its task's) and tick ``sample``.
 
     Without a sample (no tick yet) alpha is NaN, the TCP is the scene's and the
     arrows are zero. ``p_goal`` None means no goal (NaN: the marker is hidden).
+    ``goal_candidates`` (n, 3) in m are goal inference's candidates (None: off).
     """
     goal = np.full(3, math.nan) if p_goal is None else np.array(p_goal, dtype=float).reshape(3)
     if sample is None:
@@ -71,6 +91,7 @@ def frame_from_scene(
             a_out=_ZERO3,
         )
     # The sample's arrays are never mutated (the loop replaces samples), so no copies.
+    posterior, candidates = padded_belief(sample.goal_posterior, goal_candidates)
     return ViewFrame(
         model=model,
         xpos=scene.xpos_base_m,
@@ -82,11 +103,17 @@ def frame_from_scene(
         a_user=sample.a_user,
         a_robot=sample.a_robot,
         a_out=sample.a_out,
+        goal_posterior=posterior,
+        goal_candidates=candidates,
     )
 
 
 def frame_from_twin(
-    twin: Any, sample: Sample | None, p_goal: npt.ArrayLike | None, show_alpha: bool
+    twin: Any,
+    sample: Sample | None,
+    p_goal: npt.ArrayLike | None,
+    show_alpha: bool,
+    goal_candidates: npt.ArrayLike | None = None,
 ) -> ViewFrame:
     """A :class:`ViewFrame` of a ``sim.twin.Twin`` now, with the control tick ``sample``.
 
@@ -98,4 +125,4 @@ def frame_from_twin(
     """
     data: mujoco.MjData = twin.data
     scene = ScenePoses(twin.task, data.xpos.copy(), data.xquat.copy(), twin.tcp_position())
-    return frame_from_scene(data.model, scene, sample, p_goal, show_alpha)
+    return frame_from_scene(data.model, scene, sample, p_goal, show_alpha, goal_candidates)

@@ -83,7 +83,9 @@ class SceneFrameSource:
         )
         if frame is None or not same:
             model = sim_scene.build_model(scene.task)
-            frame = frame_from_scene(model, scene, sample, goal, show)
+            frame = frame_from_scene(
+                model, scene, sample, goal, show, getattr(self.loop, "goal_candidates", None)
+            )
             self._frame, self._key = frame, (sample, goal, show, scene.task)
         return frame
 
