@@ -12,7 +12,6 @@ whether every tick of the trial was stored.
 from __future__ import annotations
 
 import os
-import shutil
 import signal
 import socket
 import subprocess
@@ -25,6 +24,8 @@ from pathlib import Path
 from typing import IO, Any
 
 import httpx
+
+from backend.chromium import find_chromium
 
 #: Flags for headless Chromium here; swiftshader gives viser's WebGL a software renderer.
 CHROMIUM_ARGS = [
@@ -63,8 +64,8 @@ def free_port() -> int:
 
 
 def chromium_path() -> str | None:
-    """Debian's Chromium on PATH, if installed."""
-    return shutil.which("chromium") or shutil.which("chromium-browser")
+    """A Chromium on PATH or Playwright's own, if there is one (``backend.chromium``)."""
+    return find_chromium()
 
 
 @dataclass

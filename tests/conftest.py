@@ -7,6 +7,7 @@ from collections.abc import Iterator
 import pytest
 
 from backend.robots.twin import TwinRobot
+from tests._postgres import stop_embedded_postgres
 
 
 @pytest.fixture(scope="session")
@@ -16,3 +17,8 @@ def twin_robot() -> Iterator[TwinRobot]:
     robot.connect()
     yield robot
     robot.disconnect()
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    """Stop the embedded PostgreSQL if this run started one (``tests/_postgres.py``)."""
+    stop_embedded_postgres()

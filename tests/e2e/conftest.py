@@ -1,4 +1,9 @@
-"""A real server process and a real headless Chromium (Debian's, found on PATH)."""
+"""A real server process and a real headless Chromium.
+
+The Chromium is one on PATH or Playwright's own, else ``playwright install chromium`` is
+run; if that fails too the run stops with one message saying how to install one
+(``backend.chromium``). Browser tests never skip.
+"""
 
 from __future__ import annotations
 
@@ -7,7 +12,8 @@ from collections.abc import Iterator
 import pytest
 from playwright.sync_api import Browser, Playwright, sync_playwright
 
-from backend.bench_server import CHROMIUM_ARGS, ServerProcess, chromium_path, start_server
+from backend.bench_server import CHROMIUM_ARGS, ServerProcess, start_server
+from backend.chromium import ChromiumMissingError, ensure_chromium
 
 Server = ServerProcess
 
@@ -29,11 +35,17 @@ def playwright() -> Iterator[Playwright]:
         yield p
 
 
+@pytest.fixture(scope="session")
+def chromium_executable() -> str:
+    """A Chromium's path; without one the whole run stops with one message (never a skip)."""
+    try:
+        return ensure_chromium()
+    except ChromiumMissingError as exc:
+        pytest.exit(str(exc), returncode=pytest.ExitCode.TESTS_FAILED)
+
+
 @pytest.fixture(scope="module")
-def browser(playwright: Playwright) -> Iterator[Browser]:
-    path = chromium_path()
-    if path is None:  # a failure, never a skip
-        pytest.fail("Chromium is not installed: apt-get install -y chromium (see .ci/run)")
-    b = playwright.chromium.launch(executable_path=path, args=CHROMIUM_ARGS)
+def browser(playwright: Playwright, chromium_executable: str) -> Iterator[Browser]:
+    b = playwright.chromium.launch(executable_path=chromium_executable, args=CHROMIUM_ARGS)
     yield b
     b.close()

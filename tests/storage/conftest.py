@@ -1,8 +1,8 @@
 """Storage test fixtures: every database test runs on a temporary SQLite file and on PostgreSQL.
 
-PostgreSQL is ``$SOALAB_TEST_POSTGRES_URL``, default the local ``test`` database
-(trust auth). Each test gets a schema of its own, created before and dropped
-after (``search_path`` in the URL), so tests never see each other's tables.
+PostgreSQL is ``$SOALAB_TEST_POSTGRES_URL``, else an embedded server the test run
+starts for itself (``tests/_postgres.py``). Each test gets a schema of its own, created
+before and dropped after (``search_path`` in the URL), so tests never see each other's tables.
 An unreachable PostgreSQL fails the tests that need it; it never skips them.
 """
 
@@ -18,21 +18,22 @@ from sqlalchemy import Engine
 from sqlalchemy.engine import make_url
 
 from backend.storage.db import make_engine, upgrade
-
-PG_URL = os.environ.get(
-    "SOALAB_TEST_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test"
-)
+from tests._postgres import postgres_url
 
 
 def _pg_conninfo() -> str:
-    return make_url(PG_URL).set(drivername="postgresql").render_as_string(hide_password=False)
+    return (
+        make_url(postgres_url()).set(drivername="postgresql").render_as_string(hide_password=False)
+    )
 
 
 def pg_schema_url(schema: str, *options: str) -> str:
-    """``PG_URL`` with ``search_path`` set to ``schema`` (and more ``-c`` options)."""
+    """The tests' PostgreSQL URL, ``search_path`` set to ``schema`` (and more ``-c`` options)."""
     opts = " ".join((f"-csearch_path={schema}", *options))
     return (
-        make_url(PG_URL).update_query_dict({"options": opts}).render_as_string(hide_password=False)
+        make_url(postgres_url())
+        .update_query_dict({"options": opts})
+        .render_as_string(hide_password=False)
     )
 
 
@@ -43,7 +44,7 @@ def pg_schema() -> Iterator[str]:
     try:
         conn = psycopg.connect(_pg_conninfo(), autocommit=True, connect_timeout=5)
     except psycopg.OperationalError as exc:
-        pytest.fail(f"PostgreSQL is needed at {PG_URL} and is not reachable: {exc}")
+        pytest.fail(f"PostgreSQL is needed at {postgres_url()} and is not reachable: {exc}")
     with conn:
         conn.execute(f'CREATE SCHEMA "{schema}"')
         try:
