@@ -96,8 +96,12 @@ class TrialStore(Protocol):
         rate_hz: float,
         settings: dict,
         study: Mapping[str, Any] | None = None,
+        with_trial: Callable[[Any, int], object] | None = None,
     ) -> int:
-        """Insert a running trial and commit it; return its id."""
+        """Insert a running trial and commit it; return its id.
+
+        ``with_trial(conn, trial_id)`` writes in the same transaction (both or neither).
+        """
         ...
 
     def recorder_for(self, trial_id: int) -> Recorder:
@@ -431,10 +435,12 @@ class ControlService:
         *,
         study: Mapping[str, Any] | None = None,
         override_dial: bool = False,
+        with_trial: Callable[[Any, int], object] | None = None,
     ) -> int:
         """Create the trial's row, reset the scene for it and start recording; returns its id.
 
-        ``study``: the plan's coordinates stored with the trial (session, step ...).
+        ``study``: the plan's coordinates stored with the trial (session, step ...);
+        ``with_trial(conn, trial_id)``: the caller's writes committed with the row.
         A dial trial whose absolute dial is not at the initial alpha is refused
         (``DialNotAtStartError``) unless ``override_dial``; the ``trial_start``
         event says where the dial was and whether it was overridden.
@@ -458,6 +464,7 @@ class ControlService:
             rate_hz=self.loop.config.rate_hz,
             settings=self.settings_snapshot,
             study=study,
+            with_trial=with_trial,
         )
 
         def begin() -> tuple[int, deque[Sample]]:

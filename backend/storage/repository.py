@@ -17,13 +17,14 @@ from __future__ import annotations
 import datetime as dt
 import logging
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
-from sqlalchemy import Engine, case, false, insert, select, update
+from sqlalchemy import Connection, Engine, case, false, insert, select, update
 from sqlalchemy.orm import Session
 
+from backend.crash_points import START_TRIAL_COMMITTED, START_TRIAL_UNCOMMITTED, crash_point
 from backend.storage.measures import TrialMeasures, TrialMetrics
 from backend.storage.models import ALPHA_MODES, TRIAL_STATUSES, Event, SampleRow, Trial
 from backend.vocabulary import AlphaMode, EventKind, GraspPhase, TrialStatus, checked
@@ -85,6 +86,7 @@ class Repository:
         settings: Mapping[str, Any] | None = None,
         study: Mapping[str, Any] | None = None,
         started_at: dt.datetime | None = None,
+        with_trial: Callable[[Connection, int], object] | None = None,
     ) -> int:
         """Insert a running trial and commit; return its id.
 
@@ -92,6 +94,9 @@ class Repository:
         [0, 1]; ``control_rate_hz`` in Hz; ``settings`` is the JSON of every
         setting in force; ``started_at`` (UTC) defaults to now. ``study`` holds
         the plan's coordinates of a study trial (``STUDY_TRIAL_FIELDS``).
+        ``with_trial(conn, trial_id)`` writes what belongs with the row (a study
+        session's transition) in the same transaction: both commit, or neither
+        (it raising rolls the row back).
         """
         unknown = set(study or {}) - set(STUDY_TRIAL_FIELDS)
         if unknown:
@@ -116,6 +121,10 @@ class Repository:
         }
         with self.engine.begin() as conn:
             trial_id = conn.execute(insert(Trial).values(**values).returning(Trial.id)).scalar_one()
+            if with_trial is not None:
+                with_trial(conn, int(trial_id))
+            crash_point(START_TRIAL_UNCOMMITTED)
+        crash_point(START_TRIAL_COMMITTED)
         log.info("trial %d started: %s/%s, alpha %s", trial_id, task, goal, alpha_mode)
         return int(trial_id)
 

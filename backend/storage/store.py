@@ -21,10 +21,10 @@ import dataclasses
 import datetime as dt
 import logging
 import os
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any, Protocol
 
-from sqlalchemy import Engine, inspect
+from sqlalchemy import Connection, Engine, inspect
 
 from backend.storage.db import current_revision, make_engine, upgrade
 from backend.storage.models import EVENT_COLUMNS, TRIAL_COLUMNS, Trial
@@ -122,10 +122,13 @@ class DatabaseTrialStore:
         rate_hz: float,
         settings: dict[str, Any],
         study: Mapping[str, Any] | None = None,
+        with_trial: Callable[[Connection, int], object] | None = None,
     ) -> int:
         """Insert a running trial for ``spec`` and commit; return its id.
 
-        ``study``: the plan's coordinates of a study trial (session, phase, step ...).
+        ``study``: the plan's coordinates of a study trial (session, phase, step ...);
+        ``with_trial(conn, trial_id)``: more writes in the row's transaction (see
+        ``Repository.create_trial``).
         """
         return self.repo.create_trial(
             task=spec.task,
@@ -136,6 +139,7 @@ class DatabaseTrialStore:
             robot=robot,
             settings=settings,
             study=study,
+            with_trial=with_trial,
         )
 
     def recorder_for(self, trial_id: int) -> Recorder:

@@ -36,6 +36,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Final
 
+from sqlalchemy import Connection
 from sqlalchemy.exc import IntegrityError
 
 from backend.control.service import ControlService, DialNotAtStartError, ServiceError, TrialSpec
@@ -492,36 +493,64 @@ class StudyService:
             "data_collection": step.data_collection,
             "attempt": state.attempt,
         }
+        dial_reading = self.control.hub.dial_status().reading if dial_problem else None
+
+        def record_start(conn: Connection, trial_id: int) -> None:
+            """The session's ``trial_started``, in the trial row's own transaction."""
+            t = runner.apply(plan, state, Action("trial_started", trial_id=trial_id))
+            extra = []
+            if dial_problem is not None:
+                extra.append(
+                    runner.Record(
+                        "deviation",
+                        {
+                            "action": "start_trial",
+                            "step": step.id,
+                            "attempt": state.attempt,
+                            "trial_id": trial_id,
+                            "deviation": "dial_not_at_start",
+                            "reason": reason,
+                            "problem": dial_problem,
+                            "dial_reading": dial_reading,
+                            "alpha_initial": spec.alpha,
+                        },
+                    )
+                )
+            self.store.write_transition(conn, row.id, row.revision, t.state, (*t.records, *extra))
+            recorded.append(trial_id)
+
+        # The trial's row and the session's move to ``running`` commit together: a start
+        # cut by a crash leaves both (the trial is found interrupted at restart and the
+        # step waits for a re-run) or neither (the session is still ready).
+        recorded: list[int] = []
         try:
-            trial_id = self.control.start_trial(spec, study=study, override_dial=override_dial)
+            trial_id = self.control.start_trial(
+                spec, study=study, override_dial=override_dial, with_trial=record_start
+            )
         except DialNotAtStartError as exc:
             raise ConflictError(
                 f"{exc}; or start anyway with override_dial and a reason (a deviation)"
             ) from exc
-        except ServiceError as exc:
+        except (StaleSessionError, IntegrityError) as exc:
+            raise ConflictError(
+                f"session {row.id} changed meanwhile; reload and try again"
+            ) from exc
+        except TransitionError as exc:
             raise ConflictError(str(exc)) from exc
+        except Exception as exc:
+            if recorded:  # stored, then the loop refused it: the trial is closed as aborted
+                self._end_cut_start(row.id, recorded[0])
+            if isinstance(exc, ServiceError):
+                raise ConflictError(str(exc)) from exc
+            raise
         self._newest_trial = (row.id, trial_id, step)
-        extra = []
-        if dial_problem is not None:
-            dial = self.control.hub.dial_status()
-            extra.append(
-                runner.Record(
-                    "deviation",
-                    {
-                        "action": "start_trial",
-                        "step": step.id,
-                        "attempt": state.attempt,
-                        "trial_id": trial_id,
-                        "deviation": "dial_not_at_start",
-                        "reason": reason,
-                        "problem": dial_problem,
-                        "dial_reading": dial.reading,
-                        "alpha_initial": spec.alpha,
-                    },
-                )
-            )
-        # The trial may end (and report) before this is stored: the report waits for the lock.
-        self._transition(row, Action("trial_started", trial_id=trial_id), extra)
+
+    def _end_cut_start(self, session_id: int, trial_id: int) -> None:
+        """A stored start the loop did not begin: the session hears its trial was aborted."""
+        current = self._row(session_id)
+        if current.state.stage == "running" and current.state.trial_id == trial_id:
+            action = Action("trial_ended", trial_id=trial_id, status="aborted", grasp_success=None)
+            self._transition(current, action)
 
     def _stop_trial(self, row: SessionRow) -> None:
         if row.state.stage != "running":

@@ -187,6 +187,31 @@ class StudyStore:
         ``StaleSessionError`` when the session's revision is no longer
         ``expected_revision`` (someone else moved it first).
         """
+        with self.engine.begin() as conn:
+            return self.write_transition(
+                conn,
+                session_id,
+                expected_revision,
+                state,
+                records,
+                confirm_trial=confirm_trial,
+                answers=answers,
+                tablet_token_sha256=tablet_token_sha256,
+            )
+
+    def write_transition(
+        self,
+        conn: Connection,
+        session_id: int,
+        expected_revision: int,
+        state: SessionState,
+        records: Sequence[Record],
+        *,
+        confirm_trial: tuple[int, bool] | None = None,
+        answers: tuple[str, int | None, int | None, Sequence[Answer]] | None = None,
+        tablet_token_sha256: str | None = None,
+    ) -> int:
+        """``save_transition`` inside the caller's transaction ``conn`` (it commits or not)."""
         now = utcnow()
         values: dict[str, Any] = {
             **_state_columns(state),
@@ -200,48 +225,47 @@ class StudyStore:
         if tablet_token_sha256 is not None:
             values["tablet_token_sha256"] = tablet_token_sha256
             values["tablet_paired_at"] = now
-        with self.engine.begin() as conn:
-            changed = conn.execute(
-                update(StudySession)
-                .where(
-                    StudySession.id == session_id,
-                    StudySession.revision == expected_revision,
-                )
-                .values(**values)
-            ).rowcount
-            if changed != 1:
-                raise StaleSessionError(
-                    f"session {session_id} changed meanwhile; reload it and try again"
-                )
-            trial_id = confirm_trial[0] if confirm_trial else state.trial_id
-            _add_events(conn, session_id, trial_id, records, now)
-            if confirm_trial is not None:
-                conn.execute(
-                    update(Trial)
-                    .where(Trial.id == confirm_trial[0])
-                    .values(success_confirmed=confirm_trial[1])
-                )
-            if answers is not None:
-                step_id, round_, about_trial, items = answers
-                conn.execute(
-                    insert(SurveyResponse),
-                    [
-                        {
-                            "session_id": session_id,
-                            "step": step_id,
-                            "round": round_,
-                            "trial_id": about_trial,
-                            "instrument": a.instrument,
-                            "instrument_hash": a.instrument_hash,
-                            "item": a.item,
-                            "item_position": a.item_position,
-                            "raw": a.raw,
-                            "score": a.score,
-                            "answered_at": now,
-                        }
-                        for a in items
-                    ],
-                )
+        changed = conn.execute(
+            update(StudySession)
+            .where(
+                StudySession.id == session_id,
+                StudySession.revision == expected_revision,
+            )
+            .values(**values)
+        ).rowcount
+        if changed != 1:
+            raise StaleSessionError(
+                f"session {session_id} changed meanwhile; reload it and try again"
+            )
+        trial_id = confirm_trial[0] if confirm_trial else state.trial_id
+        _add_events(conn, session_id, trial_id, records, now)
+        if confirm_trial is not None:
+            conn.execute(
+                update(Trial)
+                .where(Trial.id == confirm_trial[0])
+                .values(success_confirmed=confirm_trial[1])
+            )
+        if answers is not None:
+            step_id, round_, about_trial, items = answers
+            conn.execute(
+                insert(SurveyResponse),
+                [
+                    {
+                        "session_id": session_id,
+                        "step": step_id,
+                        "round": round_,
+                        "trial_id": about_trial,
+                        "instrument": a.instrument,
+                        "instrument_hash": a.instrument_hash,
+                        "item": a.item,
+                        "item_position": a.item_position,
+                        "raw": a.raw,
+                        "score": a.score,
+                        "answered_at": now,
+                    }
+                    for a in items
+                ],
+            )
         return expected_revision + 1
 
     # -- answers and trials ---------------------------------------------------------------
