@@ -89,6 +89,19 @@ class Settings(BaseSettings):
         0.05, gt=0, le=0.1, description="writer commits at least this often"
     )
     ws_max_message_bytes: int = Field(4096, ge=256, le=1 << 20)
+    ws_max_messages_per_s: float = Field(
+        240.0,
+        ge=60.0,
+        le=10_000.0,
+        description="messages a page may send per second on the input WebSocket (bursts of "
+        "one second's worth); a faster page is disconnected and its input dropped",
+    )
+    max_request_body_bytes: int = Field(
+        1 << 20,
+        ge=1024,
+        le=64 << 20,
+        description="largest request body (bytes); larger ones get 413 before being read",
+    )
     cpu_wakeup_latency_us: int = Field(
         0,
         ge=-1,

@@ -13,7 +13,8 @@ from fastapi.responses import FileResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
 
 from backend.api import routes, study, ws
-from backend.api.access import AccessPolicy, LoopbackGuard
+from backend.api.access import AccessPolicy, ExperimenterGate, LoopbackGuard
+from backend.api.limits import BodyLimit
 from backend.config import Settings
 from backend.runtime import Runtime
 from backend.study.service import StudyError
@@ -24,11 +25,18 @@ log = logging.getLogger(__name__)
 
 
 def access_policy(settings: Settings) -> AccessPolicy:
-    """No login on loopback; elsewhere the configured secret, or a new one printed now."""
+    """The configured secret, honoured on loopback too; else no login on loopback, and
+    elsewhere a new secret printed now."""
+    if settings.experimenter_secret is not None:
+        if settings.loopback_only:
+            log.warning(
+                "served on %s with SOALAB_EXPERIMENTER_SECRET set: the panel asks for it "
+                "(unset it for no login on this computer)",
+                settings.host,
+            )
+        return AccessPolicy(settings.experimenter_secret.get_secret_value(), required=True)
     if settings.loopback_only:
         return AccessPolicy(None, required=False)
-    if settings.experimenter_secret is not None:
-        return AccessPolicy(settings.experimenter_secret.get_secret_value(), required=True)
     secret = secrets.token_urlsafe(12)
     log.warning(
         "served on %s: the panel asks for the experimenter's secret, generated for this "
@@ -62,8 +70,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(study.router)
     app.include_router(study.tablet)
     app.add_exception_handler(StudyError, study.study_error_handler)
+    # Outermost first at the door: the loopback guard, the secret, then the body's size.
+    app.add_middleware(BodyLimit, max_bytes=settings.max_request_body_bytes)
+    app.add_middleware(ExperimenterGate, policy=app.state.access)
     if settings.loopback_only:
-        app.add_middleware(LoopbackGuard)
+        app.add_middleware(LoopbackGuard, port=settings.port)
     app.include_router(ws.router)
     app.mount("/static", StaticFiles(directory=FRONTEND_DIR), name="static")
 

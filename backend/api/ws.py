@@ -17,7 +17,9 @@ Protocol (JSON text messages):
 A malformed, unknown, out-of-range or non-driver message is refused with an
 error reply and logged as an ``input_rejected`` event (at most one event per
 second per page, with a count); it never moves the arm. A message larger than
-the configured limit closes the connection (code 1009).
+the configured limit closes the connection (code 1009); so does a page sending
+more messages a second than ``ws_max_messages_per_s`` (code 1008, logged): its
+input is dropped, so the arm stops as on stale input.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ from typing import Any
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
 from backend.api.access import websocket_allowed
+from backend.api.limits import MessageRate
 from backend.inputs.hub import NotDriverError
 from backend.inputs.state import InvalidInputError
 from backend.runtime import Runtime
@@ -80,6 +83,7 @@ async def input_socket(websocket: WebSocket) -> None:
     runtime: Runtime = websocket.app.state.runtime
     hub = runtime.service.hub
     max_bytes = runtime.settings.ws_max_message_bytes
+    rate = MessageRate(runtime.settings.ws_max_messages_per_s)
     client = websocket.query_params.get("name", "page") + "-" + uuid.uuid4().hex[:8]
     if not websocket_allowed(websocket):
         await websocket.close(code=1008, reason="log in with the experimenter's secret")
@@ -109,6 +113,13 @@ async def input_socket(websocket: WebSocket) -> None:
         while True:
             message = await websocket.receive()
             if message["type"] == "websocket.disconnect":
+                break
+            if not rate.allow():
+                too_fast = f"more than {rate.rate_per_s:g} messages a second: disconnected"
+                rejections.add(too_fast)
+                rejections.flush()
+                log.warning("input page %s closed: %s", client, too_fast)
+                await websocket.close(code=1008, reason="too many messages")
                 break
             text = message.get("text")
             if text is None:

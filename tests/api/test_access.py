@@ -338,9 +338,8 @@ def test_a_loopback_service_refuses_other_names_and_other_sites(loopback: TestCl
         ws.receive_json()
     assert closed.value.code == 1008
     # ...while the panel's own page (its origin is this service) can, and so can scripts.
-    ok = client.post(
-        "/api/participants", json={"code": "GUARD1"}, headers={"origin": "http://127.0.0.1:8000"}
-    )
+    own = f"http://127.0.0.1:{client.app.state.settings.port}"
+    ok = client.post("/api/participants", json={"code": "GUARD1"}, headers={"origin": own})
     assert ok.status_code == 201
     assert client.get("/api/state", headers={"origin": "https://evil.example"}).status_code == 200
 
