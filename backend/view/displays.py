@@ -2,8 +2,10 @@
 
 - :class:`ParticipantDisplay` (default port 8080): the twin and the assistance
   level alpha as a progress bar with its percentage ("participants see the
-  current level of assistance as a progress bar and a percentage"), which the
-  perception test hides (:attr:`ParticipantDisplay.show_alpha`). Nothing else.
+  current level of assistance as a progress bar and a percentage"), drawn across
+  the foot of the display in large type for a monitor across the table, which the
+  perception test hides (:attr:`ParticipantDisplay.show_alpha`). Nothing else: none
+  of viser's own interface shows.
 - :class:`ExperimenterDisplay` (default port 8081, for an iframe in the
   experimenter's panel): the same twin plus overlays that never reach the
   participant's browser, being on another server: arrows from the TCP for
@@ -176,11 +178,73 @@ class Display:
         self.stop()
 
 
+#: The participant's monitor, drawn over viser's canvas by one HTML element of viser's
+#: GUI (``gui.add_html``: its content is set as the element's inner HTML, so a
+#: ``<style>`` in it applies to the whole page). viser's own interface (the control
+#: panel, its title, notifications) is made invisible, the canvas stays; the bar spans
+#: the display's width at its foot and the percentage is in large type (at least
+#: 56 px, white on black). The full-screen button is hidden while the page is full
+#: screen. ``visibility`` rather than ``display``: a child may be visible inside a
+#: hidden parent, so the overlay shows while the panel that holds it does not.
+MONITOR_CSS = """<style>
+body * { visibility: hidden !important; }
+canvas, .soalab-monitor, .soalab-monitor * { visibility: visible !important; }
+.soalab-monitor { position: fixed; left: 0; right: 0; bottom: 0; z-index: 10000;
+  display: flex; align-items: center; gap: max(16px, 2vw); box-sizing: border-box;
+  padding: max(10px, 1.5vh) max(16px, 2vw); background: #000; color: #fff;
+  font-family: system-ui, sans-serif; font-weight: 700; line-height: 1; }
+.soalab-monitor[data-visible="false"] { visibility: hidden !important; }
+.soalab-label { font-size: max(28px, 4vh); }
+.soalab-bar { flex: 1; height: max(40px, 7vh); background: #333; border: 3px solid #fff;
+  box-sizing: border-box; }
+.soalab-fill { height: 100%; background: #ffd600; }
+.soalab-percent { font-size: max(56px, 10vh); min-width: 4.2ch; text-align: right;
+  font-variant-numeric: tabular-nums; }
+.soalab-fullscreen { position: fixed; top: 12px; right: 12px; z-index: 10001;
+  font: 600 18px system-ui, sans-serif; padding: 8px 14px; color: #fff; background: #000c;
+  border: 2px solid #fff; border-radius: 6px; cursor: pointer; }
+:root:fullscreen .soalab-fullscreen { display: none; }
+</style>"""
+
+#: Puts the page full screen (a click is the user gesture the browser asks for).
+_FULLSCREEN_BUTTON = (
+    '<button class="soalab-fullscreen" data-testid="fullscreen" '
+    'onclick="document.documentElement.requestFullscreen()">Full screen</button>'
+)
+
+
+def monitor_html(percent: float | None, *, visible: bool) -> str:
+    """The participant monitor's HTML for bar value ``percent`` (0..100, None: a dash).
+
+    With ``visible`` False (the perception test) the page gets no value at all: an
+    empty, invisible monitor, and viser's interface stays hidden.
+    """
+    if not visible:
+        body = '<div class="soalab-monitor" data-testid="alpha-monitor" data-visible="false"></div>'
+        return MONITOR_CSS + _FULLSCREEN_BUTTON + body
+    text = "–" if percent is None else f"{percent:.0f} %"
+    width = 0.0 if percent is None else percent
+    value = "" if percent is None else f' data-percent="{percent:.0f}"'
+    body = (
+        f'<div class="soalab-monitor" data-testid="alpha-monitor" data-visible="true"{value}>'
+        '<span class="soalab-label">Assistance</span>'
+        '<div class="soalab-bar" data-testid="alpha-bar">'
+        f'<div class="soalab-fill" data-testid="alpha-fill" style="width: {width:.0f}%"></div>'
+        "</div>"
+        f'<span class="soalab-percent" data-testid="alpha-percent">{text}</span>'
+        "</div>"
+    )
+    return MONITOR_CSS + _FULLSCREEN_BUTTON + body
+
+
 class ParticipantDisplay(Display):
     """The participant's screen: the twin and the assistance level (bar + percentage).
 
-    Thread-safe for :attr:`show_alpha` and :meth:`set_alpha`; frames come from the
-    publisher's thread.
+    The bar and the percentage are one overlay across the foot of the display
+    (:func:`monitor_html`); nothing of viser's own interface shows. Bar and number
+    move in whole percents (the number's precision), so a dial turned slowly sends
+    at most 101 different contents. Thread-safe for :attr:`show_alpha` and
+    :meth:`set_alpha`; frames come from the publisher's thread.
     """
 
     def __init__(
@@ -197,26 +261,23 @@ class ParticipantDisplay(Display):
         self._lock = threading.Lock()
         self._show_alpha = bool(show_alpha)
         self._alpha = math.nan
-        self._shown_visible = self._show_alpha
-        self._shown_value = 0.0
-        self._shown_text = self._text(None)
+        self._shown_html = self._target_locked()
         super().__init__(
             model, host=host, port=port, label=label, camera=camera, fast_poses=fast_poses
         )
 
     def _build(self) -> None:
-        gui = self.server.gui
-        self.alpha_text = gui.add_markdown(self._shown_text, visible=self._shown_visible)
-        self.alpha_bar = gui.add_progress_bar(self._shown_value, visible=self._shown_visible)
-
-    @staticmethod
-    def _text(percent: float | None) -> str:
-        return "Assistance: **–**" if percent is None else f"Assistance: **{percent:.0f} %**"
+        self.monitor = self.server.gui.add_html(self._shown_html)
 
     @property
     def alpha(self) -> float:
         """The alpha last given (NaN before any)."""
         return self._alpha
+
+    @property
+    def monitor_content(self) -> str:
+        """The monitor's HTML as the browsers have it."""
+        return self._shown_html
 
     @property
     def show_alpha(self) -> bool:
@@ -238,44 +299,25 @@ class ParticipantDisplay(Display):
             self._alpha = float(alpha)
             self._refresh_locked()
 
-    def _target_locked(self) -> tuple[bool, float, str]:
-        """What the browser should have: visibility, bar value (0..100) and text.
-
-        While hidden the browser is sent no alpha at all: bar 0, no number.
-        """
+    def _target_locked(self) -> str:
+        """The monitor's HTML the browser should have; while hidden, without any alpha."""
         if not self._show_alpha:
-            return False, 0.0, self._text(None)
+            return monitor_html(None, visible=False)
         percent = alpha_percent(self._alpha)
-        return True, 0.0 if percent is None else percent, self._text(percent)
-
-    def _stale_locked(self) -> bool:
-        return self._target_locked() != (
-            self._shown_visible,
-            self._shown_value,
-            self._shown_text,
-        )
+        return monitor_html(None if percent is None else round(percent), visible=True)
 
     def _refresh_locked(self) -> None:
-        if not self._stale_locked():
+        target = self._target_locked()
+        if target == self._shown_html:
             return
-        visible, value, text = self._target_locked()
-        with self.server.atomic():
-            if value != self._shown_value:
-                self.alpha_bar.value = value  # type: ignore[misc]  # (viser's typing)
-                self._shown_value = value
-            if text != self._shown_text:
-                self.alpha_text.content = text
-                self._shown_text = text
-            if visible != self._shown_visible:
-                self.alpha_bar.visible = visible
-                self.alpha_text.visible = visible
-                self._shown_visible = visible
+        self.monitor.content = target
+        self._shown_html = target
 
     def _pending(self, frame: ViewFrame) -> bool:
         with self._lock:
             self._alpha = float(frame.alpha)
             self._show_alpha = bool(frame.show_alpha)
-            return self._stale_locked()
+            return self._target_locked() != self._shown_html
 
     def _send(self, frame: ViewFrame) -> None:
         with self._lock:

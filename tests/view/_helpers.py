@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import time
 from collections.abc import Callable
 from typing import Any
@@ -92,27 +93,33 @@ def wait_until(predicate: Callable[[], object], timeout: float = 10.0, poll: flo
     return bool(predicate())
 
 
+def monitor_state(content: str) -> tuple[bool, float, str]:
+    """(visible, bar value 0..100, percentage text) of the participant monitor's HTML."""
+    visible = re.search(r'data-testid="alpha-monitor" data-visible="(true|false)"', content)
+    assert visible, "no alpha monitor in the HTML"
+    width = re.search(r'data-testid="alpha-fill" style="width: ([0-9.]+)%"', content)
+    text = re.search(r'data-testid="alpha-percent">([^<]*)<', content)
+    return (
+        visible.group(1) == "true",
+        float(width.group(1)) if width else 0.0,
+        text.group(1) if text else "",
+    )
+
+
 def alpha_bar(messages: list[Message]) -> tuple[bool, float, str]:
-    """(visible, bar value 0..100, text) of the participant's alpha bar in ``messages``."""
-    bars = [m for m in messages if m["type"] == "GuiProgressBarMessage"]
-    texts = [
+    """(visible, bar value 0..100, text) of the participant's alpha monitor in ``messages``."""
+    monitors = [
         m
         for m in messages
-        if m["type"] == "GuiMarkdownMessage" and "Assistance" in m["props"]["_markdown"]
+        if m["type"] == "GuiHtmlMessage" and "soalab-monitor" in m["props"]["content"]
     ]
-    assert len(bars) == 1 and len(texts) == 1, "one alpha bar and one alpha text"
-    bar, text = bars[0], texts[0]
-    value, visible = float(bar["value"]), bool(bar["props"]["visible"])
-    content = str(text["props"]["_markdown"])
+    assert len(monitors) == 1, "one alpha monitor"
+    monitor = monitors[0]
+    content = str(monitor["props"]["content"])
     for m in messages:
-        if m["type"] != "GuiUpdateMessage":
-            continue
-        if m["uuid"] == bar["uuid"]:
-            value = float(m["updates"].get("value", value))
-            visible = bool(m["updates"].get("visible", visible))
-        elif m["uuid"] == text["uuid"]:
-            content = str(m["updates"].get("_markdown", content))
-    return visible, value, content
+        if m["type"] == "GuiUpdateMessage" and m["uuid"] == monitor["uuid"]:
+            content = str(m["updates"].get("content", content))
+    return monitor_state(content)
 
 
 def world_pose(model: Any, messages: list[Message], body: str) -> tuple[np.ndarray, np.ndarray]:

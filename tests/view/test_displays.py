@@ -8,6 +8,8 @@ import socket
 import mujoco
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from backend.view.displays import (
     EXPERIMENTER_CAMERA,
@@ -15,32 +17,26 @@ from backend.view.displays import (
     ExperimenterDisplay,
     ParticipantDisplay,
     alpha_percent,
+    monitor_html,
 )
 from backend.view.probe import ViserProbe
 from sim.twin import Twin
 
-from ._helpers import HOST, browser_nodes, browser_state, close, make_frame, pose_of
+from ._helpers import (
+    HOST,
+    alpha_bar,
+    browser_nodes,
+    browser_state,
+    close,
+    make_frame,
+    monitor_state,
+    pose_of,
+)
 
 
 def gui_state(display: ParticipantDisplay) -> tuple[bool, float, str]:
-    """(visible, bar value, text) of the alpha bar as a new browser gets it."""
-    messages = browser_state(display.port)
-    bar_id, text_id = display.alpha_bar._impl.uuid, display.alpha_text._impl.uuid
-    bar = [m for m in messages if m.get("uuid") == bar_id]
-    text = [m for m in messages if m.get("uuid") == text_id]
-    value = visible = None
-    content = ""
-    for m in bar:
-        if m["type"] == "GuiProgressBarMessage":
-            value, visible = m["value"], m["props"]["visible"]
-        else:
-            value = m["updates"].get("value", value)
-            visible = m["updates"].get("visible", visible)
-    for m in text:
-        if m["type"] == "GuiUpdateMessage":
-            content = m["updates"].get("_markdown", content)
-    assert value is not None and visible is not None
-    return bool(visible), float(value), content
+    """(visible, bar value, text) of the alpha monitor as a new browser gets it."""
+    return alpha_bar(browser_state(display.port))
 
 
 @pytest.mark.parametrize(
@@ -200,3 +196,21 @@ def test_a_display_that_fails_to_build_stops_its_server() -> None:
     # (The autouse fixture checks that no server thread is left running.)
     with pytest.raises(AttributeError):
         ParticipantDisplay(None, host=HOST, port=0)
+
+
+@given(st.floats(allow_nan=True, allow_infinity=True))
+def test_the_monitor_shows_the_whole_percent_in_bar_and_number_and_nothing_when_hidden(
+    alpha: float,
+) -> None:
+    percent = alpha_percent(alpha)
+    shown = None if percent is None else round(percent)
+    visible, bar, text = monitor_state(monitor_html(shown, visible=True))
+    assert visible
+    if shown is None:
+        assert (bar, text) == (0.0, "–")
+    else:
+        assert 0 <= shown <= 100
+        assert bar == shown and text == f"{shown} %"
+    hidden = monitor_html(shown, visible=False)
+    assert monitor_state(hidden) == (False, 0.0, "")
+    assert "%" not in hidden.split("</style>")[-1]  # no number, no bar reaches the page

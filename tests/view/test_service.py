@@ -108,7 +108,7 @@ def test_the_in_process_views_follow_a_running_control_loop() -> None:
         assert not [m for m in messages if m.get("name", "").startswith("/overlay")]
         view.show_alpha = False
         time.sleep(0.2)
-        assert view.participant.alpha_bar.visible is False
+        assert 'data-visible="false"' in view.participant.monitor_content
     finally:
         view.stop()
         loop.request_stop()
