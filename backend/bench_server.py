@@ -182,7 +182,7 @@ def bench_serve(
             display_ctx = browser.new_context(viewport={"width": 1280, "height": 800})
             display = display_ctx.new_page()
             display.goto(f"http://127.0.0.1:{server.viser_port}/")
-            display.get_by_text("Assistance:").wait_for(timeout=30_000)
+            display.get_by_test_id("alpha-percent").wait_for(timeout=30_000)
             panel.bring_to_front()
             with server.api() as api:
                 trial = api.post("/api/trials", json={"task": "cylinder", "goal": "far"})

@@ -183,12 +183,13 @@ class Display:
 #: ``<style>`` in it applies to the whole page). viser's own interface (the control
 #: panel, its title, notifications) is made invisible, the canvas stays; the bar spans
 #: the display's width at its foot and the percentage is in large type (at least
-#: 56 px, white on black). The full-screen button is hidden while the page is full
+#: 56 px, white on black). Below 900 px the bar takes a row of its own, under the
+#: label and the number. The full-screen button is hidden while the page is full
 #: screen. ``visibility`` rather than ``display``: a child may be visible inside a
 #: hidden parent, so the overlay shows while the panel that holds it does not.
 MONITOR_CSS = """<style>
 body * { visibility: hidden !important; }
-canvas, .soalab-monitor, .soalab-monitor * { visibility: visible !important; }
+canvas, .soalab-monitor, .soalab-monitor *, .soalab-fullscreen { visibility: visible !important; }
 .soalab-monitor { position: fixed; left: 0; right: 0; bottom: 0; z-index: 10000;
   display: flex; align-items: center; gap: max(16px, 2vw); box-sizing: border-box;
   padding: max(10px, 1.5vh) max(16px, 2vw); background: #000; color: #fff;
@@ -198,8 +199,12 @@ canvas, .soalab-monitor, .soalab-monitor * { visibility: visible !important; }
 .soalab-bar { flex: 1; height: max(40px, 7vh); background: #333; border: 3px solid #fff;
   box-sizing: border-box; }
 .soalab-fill { height: 100%; background: #ffd600; }
-.soalab-percent { font-size: max(56px, 10vh); min-width: 4.2ch; text-align: right;
-  font-variant-numeric: tabular-nums; }
+.soalab-percent { font-size: max(56px, 10vh); min-width: 4.2ch; margin-left: auto;
+  text-align: right; font-variant-numeric: tabular-nums; }
+@media (max-width: 900px) {
+  .soalab-monitor { flex-wrap: wrap; row-gap: 8px; }
+  .soalab-bar { order: 3; flex-basis: 100%; }
+}
 .soalab-fullscreen { position: fixed; top: 12px; right: 12px; z-index: 10001;
   font: 600 18px system-ui, sans-serif; padding: 8px 14px; color: #fff; background: #000c;
   border: 2px solid #fff; border-radius: 6px; cursor: pointer; }
