@@ -15,6 +15,13 @@
 // server's newest dial reset (`dial.epoch`, `dial.alpha`); a relative dial jumps there, and
 // each input says which reset it has applied (`dial_epoch`) and what kind of dial it reads
 // (`dial`). An absolute knob must be brought there by hand (the panel says so).
+//
+// Keys that drive belong to the arm, never to a control or a frame: they are taken at the
+// window in the capture phase (before any element sees them) and their default actions
+// (a focused button's press, a radio's or a select's change, scrolling) are cancelled,
+// except in a field the experimenter types in. A clicked button, link, radio or checkbox
+// gives the focus back, and so does a frame (the 3D view): a click into it would move the
+// keyboard focus into the frame's own page, where the keys never reach this one.
 "use strict";
 
 const SoaInput = (() => {
@@ -29,6 +36,9 @@ const SoaInput = (() => {
     ArrowLeft: ["x", -1], a: ["x", -1], ArrowRight: ["x", 1], d: ["x", 1],
     q: ["twist", 1], e: ["twist", -1],
   };
+  const ALPHA_KEYS = { "]": 1, "[": -1 };
+  // Inputs that take typed text (or numbers): there, every key is the experimenter's.
+  const TYPED_INPUTS = new Set(["text", "number", "password", "search", "email", "url", "tel"]);
   const ALPHA_STEP = 0.05;
   const SEND_PERIOD_MS = 1000 / 60;
 
@@ -40,6 +50,34 @@ const SoaInput = (() => {
   }
 
   const clamp = (v, lo, hi) => Math.min(hi, Math.max(lo, v));
+
+  // Whether keys on `el` are the experimenter's typing rather than driving: a text field,
+  // or a select while it is operated (a select gives the focus back once it has changed).
+  function typingIn(el) {
+    if (!el || !el.tagName) return false;
+    if (el.isContentEditable || el.tagName === "TEXTAREA" || el.tagName === "SELECT") return true;
+    return el.tagName === "INPUT" && TYPED_INPUTS.has((el.type || "text").toLowerCase());
+  }
+
+  // Give the keyboard focus back to the page after a pointer click on a control that is not
+  // typed in, and after a select's change; a frame that took the focus gives it back at once.
+  function keepKeyboardFocus() {
+    document.addEventListener("click", (ev) => {
+      const el = ev.target && ev.target.closest
+        ? ev.target.closest("button, a, summary, input[type=radio], input[type=checkbox]") : null;
+      if (el && document.activeElement === el) el.blur();
+    });
+    document.addEventListener("change", (ev) => {
+      if (ev.target && ev.target.tagName === "SELECT") ev.target.blur();
+    });
+    window.addEventListener("blur", () => setTimeout(() => {
+      const el = document.activeElement;
+      if (el && (el.tagName === "IFRAME" || el.tagName === "FRAME")) {
+        el.blur();
+        window.focus();
+      }
+    }, 0));
+  }
 
   class Driver {
     constructor({ wsUrl, name, onState, onLease, onStatus, onError }) {
@@ -66,8 +104,9 @@ const SoaInput = (() => {
 
     start() {
       this._connect();
-      window.addEventListener("keydown", (ev) => this._key(ev, true));
-      window.addEventListener("keyup", (ev) => this._key(ev, false));
+      window.addEventListener("keydown", (ev) => this._key(ev, true), { capture: true });
+      window.addEventListener("keyup", (ev) => this._key(ev, false), { capture: true });
+      keepKeyboardFocus();
       window.addEventListener("blur", () => this.held.clear());
       window.addEventListener("gamepadconnected", () => this.onStatus(this.status()));
       window.addEventListener("gamepaddisconnected", () => this.onStatus(this.status()));
@@ -135,12 +174,14 @@ const SoaInput = (() => {
     }
 
     _key(ev, down) {
-      if (ev.target && ["INPUT", "SELECT", "TEXTAREA"].includes(ev.target.tagName)) return;
       const key = ev.key.length === 1 ? ev.key.toLowerCase() : ev.key;
-      if (down && key === "]") this.alpha = clamp(Math.round((this.alpha + ALPHA_STEP) * 1e6) / 1e6, 0, 1);
-      else if (down && key === "[") this.alpha = clamp(Math.round((this.alpha - ALPHA_STEP) * 1e6) / 1e6, 0, 1);
-      else if (key in KEY_AXES || key === " ") {
-        if (down) this.held.add(key); else this.held.delete(key);
+      if (!down) this.held.delete(key);  // a release always counts: no key stays held
+      if (typingIn(ev.target)) return;
+      if (key in ALPHA_KEYS) {
+        if (down) this.alpha = clamp(Math.round((this.alpha + ALPHA_KEYS[key] * ALPHA_STEP) * 1e6) / 1e6, 0, 1);
+        ev.preventDefault();
+      } else if (key in KEY_AXES || key === " ") {
+        if (down) this.held.add(key);
         ev.preventDefault();
       }
     }
@@ -194,5 +235,5 @@ const SoaInput = (() => {
     }
   }
 
-  return { Driver, DEFAULT_MAPPING, detectOs };
+  return { Driver, DEFAULT_MAPPING, detectOs, typingIn };
 })();

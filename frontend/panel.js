@@ -9,10 +9,47 @@
 
   const api = window.SoaApi.api;
 
-  function say(text, ok = false) {
+  // The status line. A trial it says was started is followed: once the live state has shown
+  // it running and then no more, the line says it ended, and how (from the trials list).
+  let reported = null;  // {id, seen, ended} of the trial the line is about, or null
+  function say(text, ok = false, trialId = null) {
     const el = $("message");
     el.textContent = text;
     el.className = "message" + (ok ? " ok" : "");
+    reported = trialId === null ? null : { id: trialId, seen: false, ended: false };
+  }
+
+  function followReportedTrial(trialId) {
+    if (!reported || reported.ended) return;
+    if (trialId === reported.id) reported.seen = true;
+    else if (reported.seen) {
+      reported.ended = true;
+      $("message").textContent = `trial ${reported.id} ended`;
+    }
+  }
+
+  function reportTrialOutcome(rows) {
+    if (!reported || !reported.ended) return;
+    const t = rows.find((r) => r.id === reported.id);
+    if (!t || !t.status || t.status === "running") return;
+    const grasp = t.grasp_success === null || t.grasp_success === undefined ? ""
+      : t.grasp_success ? " · grasp succeeded" : " · grasp failed";
+    $("message").textContent = `trial ${t.id} ended: ${t.status}${grasp}`;
+    reported = null;
+  }
+
+  // What the grasp box says: the phase, and while the arm is still approaching (idle) the
+  // distance to the goal; once the grasp has ended, its verdict instead of a distance.
+  const GRASP_VERDICTS = { succeeded: "object held and lifted", failed: "object not lifted" };
+  function graspText(s) {
+    const phase = s.grasp_phase || "–";
+    let text = phase;
+    if (phase in GRASP_VERDICTS) text += ` · ${GRASP_VERDICTS[phase]}`;
+    else if (phase === "idle" && s.goal_distance_m !== undefined && s.goal_distance_m !== null) {
+      text += ` · ${fmt(s.goal_distance_m * 100, 1)} cm to goal`;
+    } else if (phase !== "–" && phase !== "idle") text += " · grasp running";
+    if (s.grasp_refused) text += ` · grasp refused: ${s.grasp_refused}`;
+    return text;
   }
 
   async function guarded(fn) {
@@ -34,7 +71,7 @@
   $("task").addEventListener("change", fillGoals);
   $("start").addEventListener("click", () => guarded(async () => {
     const res = await api("POST", "/api/trials", selectedSpec());
-    say(`trial ${res.id} started`, true);
+    say(`trial ${res.id} started`, true, res.id);
   }));
   $("stop-ok").addEventListener("click", () => guarded(async () => {
     const res = await api("POST", "/api/trials/current/stop", { status: "ok" });
@@ -126,13 +163,12 @@
     if (s.at_goal) flags.push("at goal");
     else if (s.goal_limited) flags.push("slowing near goal");
     $("l-safety").textContent = flags.length ? flags.join(", ") : "ok";
-    $("l-grasp").textContent = (s.grasp_phase || "–") +
-      (s.goal_distance_m === undefined ? "" : ` · ${fmt(s.goal_distance_m * 100, 1)} cm to goal`) +
-      (s.grasp_refused ? ` · grasp refused: ${s.grasp_refused}` : "");
+    $("l-grasp").textContent = graspText(s);
     $("l-grasp").classList.toggle("refused", Boolean(s.grasp_refused));
     $("l-driver").textContent = (s.driver || "nobody") + serverDevicesText(s.server_devices);
     if (s.input && document.activeElement !== $("input-choice")) $("input-choice").value = s.input;
     const trialId = s.trial ? s.trial.id : null;
+    followReportedTrial(trialId);
     if (trialId !== lastTrialId) { lastTrialId = trialId; refreshTrials(); }
   }
 
@@ -148,6 +184,7 @@
   // --- trials -----------------------------------------------------------------------------
   async function refreshTrials() {
     const rows = await api("GET", "/api/trials?limit=15");
+    reportTrialOutcome(rows);
     const body = $("trials");
     body.innerHTML = "";
     for (const t of rows) {
@@ -223,8 +260,9 @@
     const last = driver.last;
     if (last) {
       const { input, raw } = last;
-      $("v-x").textContent = fmt(input.x, 2);
-      $("v-y").textContent = fmt(input.y, 2);
+      // In the robot's base frame, as the rows are named: + is forward (x), left (y), up (z).
+      $("v-forward").textContent = fmt(input.y, 2);
+      $("v-left").textContent = fmt(-input.x, 2);
       $("v-twist").textContent = fmt(input.twist, 2);
       $("v-alpha").textContent = fmt(input.alpha, 2);
       $("v-grasp").textContent = input.grasp ? "pressed" : "–";
@@ -316,6 +354,7 @@
     const viewHost = { "127.0.0.1": "localhost", localhost: "127.0.0.1" }[host] || host;
     $("view").src = `http://${viewHost}:${health.viser_experimenter_port}/`;
     $("participant-link").href = `http://${host}:${health.viser_port}/`;
+    $("participant-link").textContent = $("participant-link").href;  // to type on the monitor's computer
     driver.start();
     liveMapping();
     pollServerDevices();

@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import csv
 import io
+import re
 import time
 import zipfile
 
+import pytest
 from playwright.sync_api import Browser, Page, expect
 
 from tests.e2e.conftest import Server
@@ -65,7 +67,7 @@ def test_a_whole_trial_from_the_panel(browser: Browser, server: Server, tmp_path
     display_context = browser.new_context(viewport={"width": 640, "height": 480})
     participant = display_context.new_page()
     participant.goto(f"http://127.0.0.1:{server.viser_port}/")
-    expect(participant.get_by_text("Assistance:")).to_be_visible(timeout=30_000)
+    expect(participant.get_by_test_id("alpha-percent")).to_be_visible(timeout=30_000)
     page.bring_to_front()
     assert page.evaluate("document.visibilityState") == "visible"
 
@@ -97,9 +99,9 @@ def test_a_whole_trial_from_the_panel(browser: Browser, server: Server, tmp_path
     # The throttle is the dial: fully forward (-1, inverted) is alpha = 1.
     set_pad(page, axes=[0, 0, 0, -1])
     expect(page.get_by_test_id("live-alpha")).to_have_text("1.00", timeout=5_000)
-    expect(participant.get_by_text("Assistance: 100 %")).to_be_visible(timeout=30_000)
+    expect(participant.get_by_test_id("alpha-percent")).to_have_text("100 %", timeout=30_000)
     set_pad(page, axes=[0, 0, 0, 0.5])  # alpha = 0.25
-    expect(participant.get_by_text("Assistance: 25 %")).to_be_visible(timeout=30_000)
+    expect(participant.get_by_test_id("alpha-percent")).to_have_text("25 %", timeout=30_000)
 
     # Full assistance steers any push to the goal: push forward until the arm stops there.
     set_pad(page, axes=[0, -1, 0, -1])
@@ -274,4 +276,172 @@ def test_the_panel_maps_a_server_stick_and_hides_it_for_a_page(browser: Browser,
     assert mine["gamepad_id"] == SERVER_STICK["key"]
     assert (mine["twist_axis"], mine["y_axis"], mine["invert_y"]) == (0, 1, True)
     assert not errors, errors
+    context.close()
+
+
+def count_trial_starts(page: Page) -> list[str]:
+    """The panel's ``POST /api/trials`` requests from now on (each is a start)."""
+    starts: list[str] = []
+    page.on(
+        "request",
+        lambda r: (
+            starts.append(r.url) if r.method == "POST" and r.url.endswith("/api/trials") else None
+        ),
+    )
+    return starts
+
+
+def start_by_click_and_grasp_with_space(page: Page) -> None:
+    """Click *Start trial*, then press the grasp key with nothing else in between."""
+    page.get_by_test_id("start").click(no_wait_after=True)
+    expect(page.get_by_test_id("state")).to_have_text("running", timeout=10_000)
+    page.keyboard.down(" ")
+    page.wait_for_timeout(300)
+    page.keyboard.up(" ")
+
+
+def test_space_after_clicking_start_grasps_and_does_not_press_start_again(
+    browser: Browser, server: Server
+):
+    page, errors = open_panel(browser, server, pad=False)
+    starts = count_trial_starts(page)
+    start_by_click_and_grasp_with_space(page)
+    # The button gave the keyboard back: space went to the arm, a grasp ran and ended the trial.
+    assert page.evaluate("document.activeElement === document.body")
+    expect(page.get_by_test_id("live-grasp")).to_have_text(
+        re.compile(r"^(approach|close|lift|succeeded|failed)"), timeout=10_000
+    )
+    expect(page.get_by_test_id("state")).to_have_text("idle", timeout=60_000)
+    page.wait_for_timeout(500)
+    assert len(starts) == 1, starts
+    with server.api() as api:
+        trial = api.get("/api/trials?limit=1").json()[0]
+    assert trial["grasp_success"] is not None  # the grasp action ran to its verdict
+    assert not errors, errors
+    page.context.close()
+
+
+def test_after_a_trial_the_status_line_and_the_grasp_box_say_how_it_ended(
+    browser: Browser, server: Server
+):
+    page, errors = open_panel(browser, server, pad=False)
+    page.locator("body").click(position={"x": 5, "y": 5})
+    # While it runs: the status line says it started; the grasp box the distance to the goal.
+    page.get_by_test_id("start").click(no_wait_after=True)
+    expect(page.get_by_test_id("message")).to_contain_text("started", timeout=10_000)
+    trial_id = page.get_by_test_id("message").inner_text().split()[1]
+    expect(page.get_by_test_id("live-grasp")).to_contain_text("cm to goal", timeout=10_000)
+    page.keyboard.down(" ")
+    page.wait_for_timeout(300)
+    page.keyboard.up(" ")
+    expect(page.get_by_test_id("state")).to_have_text("idle", timeout=60_000)
+    # Ended: the line follows the trial, the box gives the grasp's verdict, not a distance.
+    message = page.get_by_test_id("message")
+    expect(message).to_have_text(
+        re.compile(rf"trial {trial_id} ended: ok · grasp (succeeded|failed)"), timeout=10_000
+    )
+    grasp = page.get_by_test_id("live-grasp")
+    expect(grasp).to_have_text(re.compile(r"^(succeeded|failed) · object"))
+    assert "cm to goal" not in grasp.inner_text()
+    assert not errors, errors
+    page.context.close()
+
+
+def test_keys_still_drive_the_arm_after_a_click_into_the_3d_view(browser: Browser, server: Server):
+    page, errors = open_panel(browser, server, pad=False)
+    page.locator("body").click(position={"x": 5, "y": 5})
+    page.get_by_test_id("start").click(no_wait_after=True)
+    expect(page.get_by_test_id("state")).to_have_text("running", timeout=10_000)
+    page.get_by_test_id("view").click()  # as the experimenter clicks to turn the view
+    page.wait_for_function("document.activeElement.tagName !== 'IFRAME'", timeout=5_000)
+    x0 = tcp(server)[0]
+    page.keyboard.down("ArrowUp")
+    time.sleep(1.0)
+    page.keyboard.up("ArrowUp")
+    assert tcp(server)[0] > x0 + 0.02, "the keys went into the 3D view, not to the arm"
+    page.get_by_test_id("stop-abort").click()
+    expect(page.get_by_test_id("state")).to_have_text("idle", timeout=10_000)
+    assert not errors, errors
+    page.context.close()
+
+
+def test_the_mapping_screen_names_the_axes_as_the_robot_frame_does(
+    browser: Browser, server: Server
+):
+    page, errors = open_panel(browser, server, pad=True)
+    page.evaluate("window.dispatchEvent(new Event('gamepadconnected'))")
+    set_pad(page, axes=[0, 0, 0, 0])
+    expect(page.get_by_test_id("pad-name")).to_contain_text("Extreme 3D")
+    # Base frame: x forward (away from the participant), y left, z up; as README and TCP say.
+    expect(page.get_by_test_id("map-forward")).to_contain_text("forward/back (x)")
+    expect(page.get_by_test_id("map-left")).to_contain_text("left/right (y)")
+    expect(page.get_by_test_id("map-up")).to_contain_text("up/down (z")
+    table = page.locator("table.mapping").first.inner_text()
+    assert "x (left/right)" not in table and "y (forward/back)" not in table
+    # Live values in the same frame: stick left is +y, stick forward (axis 1 at -1) is +x.
+    set_pad(page, axes=[-1, 0, 0, 0])
+    expect(page.get_by_test_id("live-left")).to_have_text("1.00", timeout=5_000)
+    expect(page.get_by_test_id("live-forward")).to_have_text("0.00")
+    set_pad(page, axes=[0, -1, 0, 0])
+    expect(page.get_by_test_id("live-forward")).to_have_text("1.00", timeout=5_000)
+    hint = page.get_by_test_id("keyboard-hint").inner_text()
+    assert "forward/back (x)" in hint and "left/right (y)" in hint
+    assert not errors, errors
+    page.context.close()
+
+
+#: How far the recent trials' table and the page stick out of their boxes (px).
+OVERFLOW = """() => {
+  const table = document.querySelector('[data-testid=trials]');
+  const box = table.closest('fieldset');
+  const t = table.getBoundingClientRect(), b = box.getBoundingClientRect();
+  return {
+    table_past_box: t.right - b.right,
+    box_scroll: box.scrollWidth - box.clientWidth,
+    page_scroll: document.documentElement.scrollWidth - document.documentElement.clientWidth,
+    rows: table.querySelectorAll('tbody tr').length,
+  };
+}"""
+
+
+@pytest.mark.parametrize("width", [1280, 1024])
+def test_recent_trials_fit_their_column(browser: Browser, server: Server, width: int):
+    with server.api() as api:  # a row with the longest names
+        api.post("/api/trials/current/stop", json={"status": "aborted"})
+        started = api.post("/api/trials", json={"task": "tomato_paste", "goal": "default"})
+        assert started.status_code == 201, started.text
+        assert api.post("/api/trials/current/stop", json={"status": "aborted"}).status_code == 200
+    context = browser.new_context(viewport={"width": width, "height": 800})
+    page = context.new_page()
+    page.goto(server.base_url + "/")
+    expect(page.get_by_test_id("trials").locator("tbody tr").first).to_contain_text(
+        "tomato_paste", timeout=20_000
+    )
+    sizes = page.evaluate(OVERFLOW)
+    assert sizes["rows"] >= 1
+    assert sizes["table_past_box"] <= 0.5, sizes
+    assert sizes["box_scroll"] <= 0, sizes
+    assert sizes["page_scroll"] <= 0, sizes
+    context.close()
+
+
+def test_loading_the_panel_finds_everything_it_asks_for(browser: Browser, server: Server):
+    context = browser.new_context(viewport={"width": 1280, "height": 800})
+    page = context.new_page()
+    missing: list[str] = []
+    page.on(
+        "response", lambda r: missing.append(f"{r.status} {r.url}") if r.status == 404 else None
+    )
+    page.goto(server.base_url + "/")
+    expect(page.get_by_test_id("state")).to_have_text(re.compile("idle|running"), timeout=20_000)
+    page.wait_for_timeout(1500)
+    # The page names its icon, and the static route serves it (no /favicon.ico guess).
+    icon = page.evaluate(
+        "document.querySelector('link[rel=icon]') && document.querySelector('link[rel=icon]').href"
+    )
+    assert icon, "the panel names no icon: the browser asks for /favicon.ico and gets a 404"
+    with server.api() as api:
+        res = api.get(icon)
+    assert res.status_code == 200 and res.headers["content-type"].startswith("image/svg+xml")
+    assert missing == [], missing
     context.close()
