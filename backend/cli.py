@@ -3,7 +3,9 @@
 ``soalab serve``      the study service: control loop, 3D views, panel, database
 ``soalab export``     every table as CSV with its codebook
 ``soalab analyze``    the paper's analyses RQ1-RQ6 of an export: report, figures, tables
-``soalab simulate``   one scripted trial on the MuJoCo twin, summarized
+``soalab simulate``   one scripted trial on the MuJoCo twin, summarized (= ``simulate trial``)
+``soalab simulate cohort`` a whole study with simulated participants, into one database
+``soalab simulate power``  study size: the power of each planned test per N (simulated)
 ``soalab plan``       the study plan a participant with a given seed gets
 ``soalab devices``    input devices on this computer: axes, buttons, live values (Linux)
 ``soalab bench loop`` the 500 Hz real-time loop's timing
@@ -133,6 +135,101 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     }
     _emit(figures, "scripted trial", args.json)
     return 0
+
+
+def _cohort_url(data_dir: str) -> str:
+    """The database of ``--data-dir``: a URL as given, or the SQLite file in that folder."""
+    if "://" in data_dir:
+        return data_dir
+    path = Path(data_dir)
+    path.mkdir(parents=True, exist_ok=True)
+    return _settings(data_dir=path).resolved_database_url
+
+
+def _load_profile(path: Path | None) -> Any:
+    from backend.simulation.profile import SimulationProfile, load_profile  # noqa: PLC0415
+
+    return SimulationProfile() if path is None else load_profile(path)
+
+
+def _cmd_simulate_cohort(args: argparse.Namespace) -> int:
+    from backend.simulation.profile import profile_toml  # noqa: PLC0415
+
+    profile = _load_profile(args.profile)
+    if args.print_profile:
+        print(profile_toml(profile), end="")
+        return 0
+    if args.participants is None or args.data_dir is None:
+        raise ValueError("simulate cohort needs --participants N and --data-dir D")
+    from backend.simulation.cohort import run_cohort  # noqa: PLC0415
+
+    url = _cohort_url(args.data_dir)
+    tty = sys.stderr.isatty()
+
+    def progress(line: str) -> None:
+        if tty:
+            print(f"\r{line}\x1b[K", end="", file=sys.stderr, flush=True)
+        else:
+            print(line, file=sys.stderr, flush=True)
+
+    result = run_cohort(
+        url,
+        args.participants,
+        seed=args.seed,
+        workers=args.workers,
+        profile=profile,
+        resume=args.resume,
+        control_rate_hz=args.control_rate_hz,
+        progress=progress,
+    )
+    if tty:
+        print(file=sys.stderr)
+    figures = result.to_json()
+    human_report(
+        "simulate cohort",
+        {
+            **figures,
+            "worker_utilisation": [round(u, 3) for u in result.worker_utilisation],
+            "completed": result.completed,
+        },
+        print,
+    )
+    if not result.completed:
+        print("stopped before the end: continue with --resume", file=sys.stderr)
+    if args.json:
+        print(json.dumps(figures))
+    return 0 if result.completed else 130
+
+
+def _cmd_simulate_power(args: argparse.Namespace) -> int:
+    from backend.simulation.power import power_report, run_power  # noqa: PLC0415
+
+    profile = _load_profile(args.profile)
+    sizes = _sizes(args.participants)
+    result = run_power(
+        sizes,
+        replicates=args.replicates,
+        profile=profile,
+        seed=args.seed,
+        bank_dir=args.bank,
+        figure=args.figure,
+        workers=args.workers,
+        progress=_stderr,
+    )
+    power_report(result, print)
+    if args.json:
+        print(json.dumps(result))
+    return 0
+
+
+def _sizes(text: str) -> list[int]:
+    try:
+        sizes = [int(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        raise ValueError(f"--participants takes sizes like 8,12,16, got {text!r}") from None
+    if not sizes or any(n < 2 for n in sizes):
+        raise ValueError(f"--participants takes sizes of at least 2, got {text!r}")
+    return sizes
 
 
 def _seed(text: str) -> int:
@@ -522,12 +619,68 @@ def build_parser() -> argparse.ArgumentParser:
     analyze.add_argument("--json", action="store_true", help="last stdout line: results.json")
     analyze.set_defaults(func=_cmd_analyze)
 
-    sim = sub.add_parser("simulate", help="one scripted trial on the twin")
-    trial_args(sim, alpha_help="fixed alpha in [0, 1]; default: the participant's dial")
-    sim.add_argument("--dial", action="store_true", help="the participant turns the dial")
-    sim.add_argument("--realtime", action="store_true", help="run at wall-clock speed")
-    sim.add_argument("--timeout", type=_positive(float), default=60.0, help="seconds")
-    sim.set_defaults(func=_cmd_simulate)
+    sim = sub.add_parser(
+        "simulate", help="one scripted trial on the twin (simulate trial), a cohort, study size"
+    )
+
+    def one_trial_args(p: argparse.ArgumentParser) -> None:
+        trial_args(p, alpha_help="fixed alpha in [0, 1]; default: the participant's dial")
+        p.add_argument("--dial", action="store_true", help="the participant turns the dial")
+        p.add_argument("--realtime", action="store_true", help="run at wall-clock speed")
+        p.add_argument("--timeout", type=_positive(float), default=60.0, help="seconds")
+        p.set_defaults(func=_cmd_simulate)
+
+    one_trial_args(sim)  # the bare command: one trial, as before
+    sim_sub = sim.add_subparsers(dest="simulate")
+    one_trial_args(sim_sub.add_parser("trial", help="one scripted trial on the twin"))
+    cohort = sim_sub.add_parser(
+        "cohort", help="a whole study with simulated participants, into one database"
+    )
+    cohort.add_argument("--participants", type=_positive(int), default=None, metavar="N")
+    cohort.add_argument(
+        "--data-dir",
+        default=None,
+        metavar="D",
+        help="the study's folder (SQLite soalab.db in it), or a PostgreSQL URL",
+    )
+    cohort.add_argument("--seed", type=int, default=0, help="the cohort's seed (default 0)")
+    cohort.add_argument(
+        "--workers", type=_positive(int), default=None, help="processes (default: the cores)"
+    )
+    cohort.add_argument("--profile", type=Path, default=None, help="TOML participant profile")
+    cohort.add_argument(
+        "--print-profile", action="store_true", help="print the profile (defaults) as TOML"
+    )
+    cohort.add_argument(
+        "--resume", action="store_true", help="continue a cut run in D (finished ones kept)"
+    )
+    cohort.add_argument(
+        "--control-rate-hz",
+        type=_positive(float),
+        default=500.0,
+        help="the twin's control rate (default 500 Hz, the service's; 100 for quick runs)",
+    )
+    cohort.add_argument("--json", action="store_true", help="last stdout line: one JSON object")
+    cohort.set_defaults(func=_cmd_simulate_cohort)
+    power = sim_sub.add_parser(
+        "power", help="study size: the share of replicates where each planned test is significant"
+    )
+    power.add_argument("--participants", default="8,12,16,24,32", help="sizes, e.g. 8,12,16")
+    power.add_argument("--replicates", type=_positive(int), default=500)
+    power.add_argument("--profile", type=Path, default=None, help="TOML participant profile")
+    power.add_argument("--seed", type=int, default=0)
+    power.add_argument(
+        "--bank",
+        type=Path,
+        default=None,
+        help="folder of the simulated-trial bank (made on first use, reused after)",
+    )
+    power.add_argument("--figure", type=Path, default=None, help="write the power curve here (PNG)")
+    power.add_argument(
+        "--workers", type=_positive(int), default=None, help="processes (default: the cores)"
+    )
+    power.add_argument("--json", action="store_true", help="last stdout line: one JSON object")
+    power.set_defaults(func=_cmd_simulate_power)
 
     plan = sub.add_parser("plan", help="the study plan a participant with this seed gets")
     plan.add_argument("--seed", type=_seed, required=True, help=f"0 to {MAX_SEED}")

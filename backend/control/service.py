@@ -77,6 +77,10 @@ PRE_START_MAX_EVENTS = 10_000
 _FINISHED_PHASES: frozenset[str] = frozenset(str(p) for p in GraspPhase if p.finished)
 
 
+#: Makes a rehearsal trial's scripted participant: ``(trial_id, spec, start_t) -> participant``.
+ScriptedFactory = Callable[[int, "TrialSpec", float], ScriptedParticipant]
+
+
 class ServiceError(RuntimeError):
     """A request the service cannot carry out now; the message says why and what to do."""
 
@@ -216,8 +220,11 @@ class ControlService:
         settings_snapshot: dict[str, Any] | None = None,
         rehearsal: bool = False,
         cpu_wakeup_latency_us: int = -1,
+        scripted: ScriptedFactory | None = None,
     ) -> None:
         self.robot = robot
+        #: Makes the scripted participant of each rehearsal trial (None: the default one).
+        self._scripted_factory = scripted
         #: The CPU wake-up latency limit held while the loop runs (µs; -1: none).
         self.cpu_wakeup_latency_us = cpu_wakeup_latency_us
         #: A scripted participant drives every trial (a dry run of the protocol, no people).
@@ -636,14 +643,17 @@ class ControlService:
         self.loop.p_goal = goal_position(task, goal)
 
     def _drive_scripted(self, trial_id: int, spec: TrialSpec) -> None:
-        """Let a scripted participant (seeded by the trial's id) drive this trial."""
-        profile = ParticipantProfile(
-            v_max=self.loop.config.v_max, dial=DialPolicy(initial_alpha=spec.alpha)
-        )
+        """Let a scripted participant (seeded by the trial's id, or the factory's) drive it."""
         now = self.clock.now()
-        participant = ScriptedParticipant(
-            goal_position(spec.task, spec.goal), seed=trial_id, profile=profile, start_t=now
-        )
+        if self._scripted_factory is not None:
+            participant = self._scripted_factory(trial_id, spec, now)
+        else:
+            profile = ParticipantProfile(
+                v_max=self.loop.config.v_max, dial=DialPolicy(initial_alpha=spec.alpha)
+            )
+            participant = ScriptedParticipant(
+                goal_position(spec.task, spec.goal), seed=trial_id, profile=profile, start_t=now
+            )
         participant.perceive(now, self.robot.read_state().p_tcp)
         self._scripted_sees = lambda s: participant.perceive(s.t, s.p_tcp, s.grasp_phase)
         self.add_tick_listener(self._scripted_sees)

@@ -30,6 +30,10 @@ class DialPolicy:
     ``hold`` keeps ``initial_alpha``. ``wander`` changes alpha at random moments
     (a Poisson process of ``changes_per_s``) by a normal step of ``step_std``,
     clipped to [0, 1] and rounded to ``resolution`` as a detented dial would be.
+    ``schedule`` sets alpha to each ``(offset_s, alpha)`` of ``schedule`` once
+    ``offset_s`` seconds have passed since the participant's ``start_t`` (an
+    offset of 0: already at its first input), a decision made beforehand (the
+    simulated participants of ``backend.simulation``).
     """
 
     mode: str = "hold"
@@ -37,12 +41,18 @@ class DialPolicy:
     changes_per_s: float = 0.3
     step_std: float = 0.2
     resolution: float = 0.05
+    schedule: tuple[tuple[float, float], ...] = ()
 
     def __post_init__(self) -> None:
-        if self.mode not in ("hold", "wander"):
-            raise ValueError(f"dial mode must be 'hold' or 'wander', got {self.mode!r}")
+        if self.mode not in ("hold", "wander", "schedule"):
+            raise ValueError(f"dial mode must be 'hold', 'wander' or 'schedule', got {self.mode!r}")
         if not 0.0 <= self.initial_alpha <= 1.0:
             raise ValueError(f"initial_alpha must be in [0, 1], got {self.initial_alpha}")
+        offsets = [offset for offset, _ in self.schedule]
+        if offsets != sorted(offsets) or any(o < 0 for o in offsets):
+            raise ValueError(f"schedule offsets must be >= 0 and in order, got {offsets}")
+        if any(not 0.0 <= a <= 1.0 for _, a in self.schedule):
+            raise ValueError(f"schedule alphas must be in [0, 1], got {self.schedule}")
 
 
 @dataclass(frozen=True)
@@ -109,6 +119,9 @@ class ScriptedParticipant:
         self._speed = self._draw_speed()
         self._next_speed_change = start_t + self.profile.speed_period_s
         self._alpha = self.profile.dial.initial_alpha
+        self._start_t = start_t
+        #: The scheduled dial changes not made yet (``schedule`` mode).
+        self._dial_pending = list(self.profile.dial.schedule)
         self._pressed_at: float | None = None
         #: When it first saw the arm in its grasp action (loop time, s), if it has.
         self._grasp_seen_t: float | None = None
@@ -173,7 +186,7 @@ class ScriptedParticipant:
         if t >= self._next_speed_change:
             self._speed = self._draw_speed()
             self._next_speed_change += prof.speed_period_s
-        self._turn_dial(dt)
+        self._turn_dial(t, dt)
 
         axes = (0.0, 0.0, 0.0)
         p = self._perceived(t)
@@ -207,8 +220,15 @@ class ScriptedParticipant:
         seen = self._grasp_seen_t
         return seen is None or seen > t - self.profile.reaction_delay_s
 
-    def _turn_dial(self, dt: float) -> None:
+    def _turn_dial(self, t: float, dt: float) -> None:
         dial = self.profile.dial
+        if dial.mode == "schedule":
+            while self._dial_pending and t - self._start_t >= self._dial_pending[0][0] - 1e-9:
+                _, target = self._dial_pending.pop(0)
+                if target != self._alpha:
+                    self._alpha = target
+                    self.alpha_changes += 1
+            return
         if dial.mode != "wander":
             return
         if self._rng.random() < dial.changes_per_s * dt:
