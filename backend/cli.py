@@ -211,7 +211,7 @@ def _cmd_simulate_power(args: argparse.Namespace) -> int:
         replicates=args.replicates,
         profile=profile,
         seed=args.seed,
-        bank_dir=args.bank,
+        bank_url=_cohort_url(args.data_dir),
         figure=args.figure,
         workers=args.workers,
         progress=_stderr,
@@ -670,10 +670,10 @@ def build_parser() -> argparse.ArgumentParser:
     power.add_argument("--profile", type=Path, default=None, help="TOML participant profile")
     power.add_argument("--seed", type=int, default=0)
     power.add_argument(
-        "--bank",
-        type=Path,
-        default=None,
-        help="folder of the simulated-trial bank (made on first use, reused after)",
+        "--data-dir",
+        required=True,
+        metavar="D",
+        help="a simulated cohort's database (folder or URL): its trials are the bank",
     )
     power.add_argument("--figure", type=Path, default=None, help="write the power curve here (PNG)")
     power.add_argument(

@@ -221,7 +221,9 @@ def _worker(
             def on_trial(done: TrialDone, code: str = code) -> None:
                 events.put(("trial", index, code, done.status, done.duration_s))
 
-            finished = driver.run(job.participant_id, participant, on_trial=on_trial, stop=stop_flag)
+            finished = driver.run(
+                job.participant_id, participant, on_trial=on_trial, stop=stop_flag
+            )
             events.put(("participant", index, job.code, finished))
     except BaseException as exc:
         events.put(("error", index, f"{type(exc).__name__}: {exc}"))

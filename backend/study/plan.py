@@ -218,6 +218,11 @@ def draw_perception_rounds(draws: _Draws) -> tuple[PerceptionRound, ...]:
     return tuple(rounds)
 
 
+def plan_perception_rounds(seed: int) -> tuple[PerceptionRound, ...]:
+    """The perception rounds ``draw_plan(seed)`` holds, without drawing the rest of the plan."""
+    return draw_perception_rounds(_Draws(check_seed(seed)))
+
+
 def check_seed(seed: int) -> int:
     """``seed`` if it is an int in [0, MAX_SEED], else ``PlanError``."""
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_SEED:

@@ -1,0 +1,7 @@
+"""Simulation test fixtures: the storage tests' databases (a SQLite file and a PostgreSQL schema)."""
+
+from __future__ import annotations
+
+from tests.storage.conftest import db_url, pg_schema, pg_url
+
+__all__ = ["db_url", "pg_schema", "pg_url"]
