@@ -162,6 +162,9 @@ def _worker(
     from backend.study.store import StudyStore  # noqa: PLC0415
 
     wall0, cpu0 = time.perf_counter(), time.process_time()
+    # A collection longer than a 2 ms tick is worth a warning in the service, where time is
+    # real; on a simulated clock it delays nothing but the cohort.
+    logging.getLogger("backend.control.gc_watch").setLevel(logging.ERROR)
     profile = SimulationProfile.model_validate_json(profile_json)
     # Not ``DatabaseTrialStore.open``: that marks every running trial interrupted, the other
     # workers' too. The main process migrated the database and recovered it before we started.

@@ -1,4 +1,4 @@
-"""Simulation test fixtures: the storage tests' databases (a SQLite file and a PostgreSQL schema)."""
+"""Simulation test fixtures: the storage tests' databases (SQLite and PostgreSQL)."""
 
 from __future__ import annotations
 

@@ -105,9 +105,9 @@ def test_soa_falls_with_alpha_and_intended_is_given_before_reverse_coding() -> N
     for item in ("obey", "control", "movement"):
         assert np.mean([int(x[item]) for x in low]) > np.mean([int(x[item]) for x in high]) + 1
     # Intended is worded negatively: people agree with it more when alpha is high.
-    assert np.mean([int(x["intended"]) for x in high]) > np.mean(
-        [int(x["intended"]) for x in low]
-    ) + 1
+    assert (
+        np.mean([int(x["intended"]) for x in high]) > np.mean([int(x["intended"]) for x in low]) + 1
+    )
 
 
 def test_perception_is_mostly_equal_at_a_small_delta_and_right_at_a_large_one() -> None:
