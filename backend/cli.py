@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import signal
 import sys
 from collections.abc import Callable, Sequence
@@ -190,6 +191,13 @@ def _cmd_simulate_cohort(args: argparse.Namespace) -> int:
         {
             **figures,
             "worker_utilisation": [round(u, 3) for u in result.worker_utilisation],
+            "physics_only_rtf_per_core": None
+            if result.physics_only_rtf is None
+            else round(result.physics_only_rtf, 2),
+            "share_of_physics_only": None
+            if result.share_of_physics_only is None
+            else round(result.share_of_physics_only, 3),
+            "load_average_1min": round(os.getloadavg()[0], 2),
             "completed": result.completed,
         },
         print,

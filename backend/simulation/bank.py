@@ -62,7 +62,7 @@ def load_bank(url: str) -> TrialBank:
     thetas: dict[float, list[float]] = {a: [] for a in ALPHA_LEVELS}
     for alpha, path, theta in rows:
         level = min(ALPHA_LEVELS, key=lambda a: abs(a - alpha))
-        if abs(level - alpha) < 1e-6:
+        if abs(level - alpha) < 1e-6 and path is not None and theta is not None:
             paths[level].append(float(path))
             thetas[level].append(float(theta))
     empty = [a for a in ALPHA_LEVELS if not paths[a]]

@@ -77,7 +77,16 @@ class CohortResult:
     workers: int
     completed: bool
     worker_utilisation: list[float] = field(default_factory=list)
-    baseline_tick_us: float | None = None
+    #: Simulated s per CPU s of physics + IK alone, measured in the workers (mean).
+    physics_only_rtf: float | None = None
+
+    @property
+    def share_of_physics_only(self) -> float | None:
+        """The cohort's real-time factor per busy worker as a share of the physics-only one."""
+        busy = sum(self.worker_utilisation)
+        if not self.physics_only_rtf or busy <= 0:
+            return None
+        return self.realtime_factor / busy / self.physics_only_rtf
 
     @property
     def realtime_factor(self) -> float:
@@ -184,6 +193,7 @@ def _worker(
         settings_snapshot={"simulated_cohort": True, "control_rate_hz": control_rate_hz},
     )
     clock.busy = lambda: control.current_trial_id is not None
+    events.put(("baseline", index, physics_only_rtf(robot)))
     study = StudyService(StudyStore(engine), control)
     trial_table = store
 
@@ -239,6 +249,27 @@ def _worker(
         events.put(("worker_done", index, cpu / wall if wall > 0 else 0.0))
 
 
+def physics_only_rtf(robot: Any, simulated_s: float = 2.0) -> float:
+    """Simulated s per CPU s of the twin's physics + IK alone (read, command): the baseline.
+
+    Measured in each worker at its start, on the same loaded machine as the
+    cohort, so that the cohort's real-time factor can be read against it.
+    """
+    import numpy as np  # noqa: PLC0415
+
+    robot.connect()
+    robot.reset("tomato_paste", "default")
+    dt = 1.0 / robot.control_rate_hz
+    v = np.array([0.02, 0.0, 0.0])
+    cpu0 = time.process_time()
+    for _ in range(int(simulated_s * robot.control_rate_hz)):
+        robot.read_state()
+        robot.command_velocity(v, dt)
+    cpu = time.process_time() - cpu0
+    robot.reset("cylinder", "far")
+    return simulated_s / cpu if cpu > 0 else float("inf")
+
+
 def _bar(done: int, total: int, width: int = 24) -> str:
     filled = int(width * done / total) if total else width
     return "#" * filled + "-" * (width - filled)
@@ -291,6 +322,7 @@ def run_cohort(
     trials, simulated_s, utilisation = 0, 0.0, [0.0] * workers
     running = set(range(workers))
     errors: list[str] = []
+    baselines: list[float] = []
     interrupted = False
     last_draw = 0.0
 
@@ -324,6 +356,8 @@ def run_cohort(
                 elif kind == "error":
                     errors.append(f"worker {index}: {event[2]}")
                     stop_event.set()
+                elif kind == "baseline":
+                    baselines.append(event[2])
                 elif kind == "worker_done":
                     utilisation[index] = event[2]
                     running.discard(index)
@@ -358,6 +392,7 @@ def run_cohort(
         workers=workers,
         completed=not interrupted and finished == participants,
         worker_utilisation=utilisation,
+        physics_only_rtf=sum(baselines) / len(baselines) if baselines else None,
     )
 
 

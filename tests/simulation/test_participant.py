@@ -160,3 +160,22 @@ def test_the_dial_model_resembles_the_papers_preferences() -> None:
     assert 0.02 <= np.mean(m == 0.0) <= 0.09  # paper 4.7 %
     assert 0.58 <= np.mean(s == 0.0) <= 0.76  # paper 66.7 %
     assert 0.10 <= np.mean(s >= 0.1 - 1e-9) <= 0.22  # paper 15.6 %
+
+
+def test_the_cohorts_json_line_has_the_issues_fields() -> None:
+    from backend.simulation.cohort import CohortResult, participant_seed  # noqa: PLC0415
+
+    result = CohortResult(
+        participants=2, trials=62, simulated_s=500.0, wall_s=20.0, workers=2, completed=True
+    )
+    line = result.to_json()
+    assert line == {
+        "participants": 2,
+        "trials": 62,
+        "simulated_s": 500.0,
+        "wall_s": 20.0,
+        "realtime_factor": 25.0,
+        "workers": 2,
+    }
+    assert [participant_seed(4, i) for i in range(3)] == [participant_seed(4, i) for i in range(3)]
+    assert len({participant_seed(4, i) for i in range(50)}) == 50
