@@ -613,6 +613,16 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _summarise_repeated_warnings() -> None:
+    """One line every few seconds for a warning that repeats (``backend.log_summary``)."""
+    import atexit  # noqa: PLC0415
+
+    from backend.log_summary import flush_into, install  # noqa: PLC0415
+
+    for handler in logging.getLogger().handlers:
+        atexit.register(flush_into, install(handler), handler)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``soalab`` console script."""
     parser = build_parser()
@@ -621,6 +631,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         level=logging.INFO if args.verbose else logging.WARNING,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
+    _summarise_repeated_warnings()
     try:
         return int(args.func(args))
     except (SimError, ValueError, RobotError) as exc:

@@ -92,6 +92,15 @@ class RealTimeClock:
         """Seconds since the clock was made (times ``speed``)."""
         return (time.perf_counter() - self._t0) * self.speed
 
+    def describe_lateness(self, late_s: float) -> str:
+        """``late_s`` of this clock's time, said in its terms (a rehearsal's is sped up)."""
+        if self.speed == 1.0:
+            return f"{late_s * 1e3:.2f} ms late"
+        return (
+            f"simulated clock behind by {late_s:.3f} s "
+            f"({late_s / self.speed * 1e3:.2f} ms of wall time at rehearsal speed {self.speed:g})"
+        )
+
     def sleep_until(self, deadline: float) -> None:
         """Sleep until ``spin_s`` (wall) before ``deadline``, then spin to it."""
         remaining = (deadline - self.now()) / self.speed - self.spin_s
@@ -99,6 +108,12 @@ class RealTimeClock:
             time.sleep(remaining)
         while self.now() < deadline:
             pass
+
+
+def _describe_lateness(clock: Clock, late_s: float) -> str:
+    """How late the loop is, in ``clock``'s own terms when it has them."""
+    describe = getattr(clock, "describe_lateness", None)
+    return str(describe(late_s)) if describe is not None else f"{late_s * 1e3:.2f} ms late"
 
 
 class SimulatedClock:
@@ -527,9 +542,9 @@ class ControlLoop:
                     if ran_s < 0.5 * span_s:
                         stats.missed_ticks_waiting += skipped
                     log.warning(
-                        "loop %.2f ms late: skipped %d tick(s); the thread ran %.2f ms of the "
-                        "%.2f ms since its last tick",
-                        late * 1e3,
+                        "loop %s: skipped %d tick(s); the thread ran %.2f ms of the "
+                        "%.2f ms (wall) since its last tick",
+                        _describe_lateness(clock, late),
                         skipped,
                         ran_s * 1e3,
                         span_s * 1e3,
