@@ -5,7 +5,6 @@ ENV UV_LINK_MODE=copy \
     UV_COMPILE_BYTECODE=1 \
     PYTHONUNBUFFERED=1 \
     SOALAB_HOST=0.0.0.0 \
-    SOALAB_VISER_HOST=0.0.0.0 \
     SOALAB_DATA_DIR=/data \
     MENAGERIE_CACHE_DIR=/data/menagerie-cache
 
@@ -21,5 +20,6 @@ COPY alembic.ini ./
 RUN uv sync --locked --no-dev
 
 VOLUME ["/data"]
-EXPOSE 8000 8080 8081
+# The 3D views listen on the container's loopback; the service relays them on 8000.
+EXPOSE 8000
 CMD ["uv", "run", "--no-dev", "soalab", "serve"]

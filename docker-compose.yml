@@ -4,8 +4,8 @@
 #   docker compose --profile postgres --env-file compose.postgres.env up
 #                                      # adds PostgreSQL and points the service at it
 #
-# Panel: http://localhost:8000/ · participant display: http://localhost:8080/ ·
-# experimenter 3D view: http://localhost:8081/ (embedded in the panel).
+# Panel: http://localhost:8000/ (it embeds the experimenter 3D view); the participant
+# display: the link and QR code under the panel's view (/view/display/<token>/).
 # The robot models are downloaded on first start into the data volume; on a machine
 # without internet, mount a MuJoCo Menagerie checkout and set MENAGERIE_ROOT (see README).
 
@@ -15,8 +15,6 @@ services:
     image: soalab:latest
     ports:
       - "8000:8000"
-      - "8080:8080"
-      - "8081:8081"
     volumes:
       - soalab-data:/data
       # - /path/to/mujoco_menagerie:/menagerie:ro    # offline models, with MENAGERIE_ROOT below

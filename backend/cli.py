@@ -217,6 +217,7 @@ def _settings(**flags: Any) -> Settings:
 def _cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn  # noqa: PLC0415
 
+    from backend.api.views import VIEW_MAX_MESSAGE_BYTES  # noqa: PLC0415
     from backend.control.realtime import raise_service_priority  # noqa: PLC0415
     from backend.main import create_app  # noqa: PLC0415
 
@@ -260,7 +261,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         create_app(settings),
         host=settings.host,
         port=settings.port,
-        ws_max_size=settings.ws_max_message_bytes,
+        # The input socket checks its own, smaller cap; the 3D views' relay checks theirs.
+        ws_max_size=max(settings.ws_max_message_bytes, VIEW_MAX_MESSAGE_BYTES),
         log_level="info" if args.verbose else "warning",
         timeout_graceful_shutdown=5,
     )

@@ -74,7 +74,9 @@ class Settings(BaseSettings):
         description="control loop rate; default: the robot's own (twin 500, gen3 40)",
     )
     viser_host: str = Field(
-        "127.0.0.1", description="address the 3D views listen on (0.0.0.0: every interface)"
+        "127.0.0.1",
+        description="loopback address the 3D views listen on; other computers open them "
+        "through the service (/view/display/<token>/, /view/experimenter/)",
     )
     viser_port: int = Field(8080, ge=0, le=65535, description="participant display (viser)")
     viser_experimenter_port: int = Field(
@@ -139,6 +141,17 @@ class Settings(BaseSettings):
                 "postgresql+psycopg://user@127.0.0.1:5432/db)"
             )
         return url
+
+    @field_validator("viser_host")
+    @classmethod
+    def _views_on_loopback(cls, host: str) -> str:
+        if not is_loopback(host):
+            raise ValueError(
+                f"the 3D views listen on loopback only, not {host!r}: other computers open "
+                "them through the service (the panel's display link, /view/display/<token>/; "
+                "the experimenter's view at /view/experimenter/), so unset SOALAB_VISER_HOST"
+            )
+        return host
 
     @model_validator(mode="after")
     def _ports_differ(self) -> Settings:

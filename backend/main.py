@@ -12,7 +12,7 @@ from fastapi import FastAPI
 from fastapi.responses import FileResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
 
-from backend.api import routes, study, ws
+from backend.api import routes, study, views, ws
 from backend.api.access import AccessPolicy, ExperimenterGate, LoopbackGuard
 from backend.api.limits import BodyLimit
 from backend.config import Settings
@@ -65,6 +65,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.runtime = None
     app.state.settings = settings
     app.state.access = access_policy(settings)
+    # The participant display's link carries this; a new one at each start.
+    app.state.display_token = secrets.token_urlsafe(16)
     app.include_router(routes.public)
     app.include_router(routes.router)
     app.include_router(study.router)
@@ -76,6 +78,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     if settings.loopback_only:
         app.add_middleware(LoopbackGuard, port=settings.port)
     app.include_router(ws.router)
+    app.include_router(views.router)
+    app.include_router(views.api)
     app.mount("/static", StaticFiles(directory=FRONTEND_DIR), name="static")
 
     @app.get("/", include_in_schema=False)

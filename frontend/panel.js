@@ -302,20 +302,27 @@
 
   // --- start ----------------------------------------------------------------------------------
   window.SoaApi.ready.then(() => guarded(async () => {
-    const [health, taskList, mappings] = await Promise.all([
-      api("GET", "/api/health"), api("GET", "/api/tasks"), api("GET", "/api/gamepad-mappings"),
+    const [access, taskList, mappings, display] = await Promise.all([
+      api("GET", "/api/access"), api("GET", "/api/tasks"), api("GET", "/api/gamepad-mappings"),
+      api("GET", "/api/display"),
     ]);
     tasks = taskList.tasks;
     for (const t of tasks) $("task").add(new Option(t.name, t.name));
     $("task").value = "cylinder";
     fillGoals();
     driver.setMappings(mappings);
+    // The 3D views come through this service (/view/...). On loopback without a login, load
+    // the experimenter's view from the other loopback name: a cross-site frame gets its own
+    // renderer process, so its WebGL rendering cannot starve this page's input. With a login
+    // it stays on this origin, where the login cookie goes.
     const host = location.hostname;
-    // On loopback, load the 3D view from the other loopback name: a cross-site frame gets
-    // its own renderer process, so its WebGL rendering cannot starve this page's input.
-    const viewHost = { "127.0.0.1": "localhost", localhost: "127.0.0.1" }[host] || host;
-    $("view").src = `http://${viewHost}:${health.viser_experimenter_port}/`;
-    $("participant-link").href = `http://${host}:${health.viser_port}/`;
+    const other = { "127.0.0.1": "localhost", localhost: "127.0.0.1" }[host];
+    $("view").src = other && !access.login_required
+      ? `${location.protocol}//${other}:${location.port}/view/experimenter/`
+      : "/view/experimenter/";
+    $("participant-link").href = display.url;
+    $("display-url").textContent = display.url + (display.warning ? ` (${display.warning})` : "");
+    $("display-qr").innerHTML = display.qr_svg;
     driver.start();
     liveMapping();
     pollServerDevices();

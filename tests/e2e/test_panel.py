@@ -2,7 +2,9 @@
 
 Keyboard, then an injected gamepad (the Gamepad API overridden in an init
 script, as a USB joystick would appear), the alpha bar on the participant's
-viser display, a grasp, the end of the trial, and the export download.
+viser display (opened from the panel's display link, through the service), a
+grasp, the end of the trial, and the export download; the display refused
+without its link's token.
 """
 
 from __future__ import annotations
@@ -62,9 +64,15 @@ def test_a_whole_trial_from_the_panel(browser: Browser, server: Server, tmp_path
 
     # The participant's monitor is another window (its own context), so the panel stays a
     # visible, foreground page: a background tab gets no animation frames and sends no input.
+    # It opens the panel's display link: the display comes through the service, with the
+    # link's token, and the experimenter's view in the panel through the service too.
+    link = page.get_by_test_id("participant-link").get_attribute("href", timeout=20_000)
+    assert link and link.startswith(server.base_url + "/view/display/"), link
+    assert "<svg" in page.get_by_test_id("display-qr").inner_html()
+    assert "/view/experimenter/" in (page.get_by_test_id("view").get_attribute("src") or "")
     display_context = browser.new_context(viewport={"width": 640, "height": 480})
     participant = display_context.new_page()
-    participant.goto(f"http://127.0.0.1:{server.viser_port}/")
+    participant.goto(link)
     expect(participant.get_by_text("Assistance:")).to_be_visible(timeout=30_000)
     page.bring_to_front()
     assert page.evaluate("document.visibilityState") == "visible"
@@ -274,4 +282,26 @@ def test_the_panel_maps_a_server_stick_and_hides_it_for_a_page(browser: Browser,
     assert mine["gamepad_id"] == SERVER_STICK["key"]
     assert (mine["twist_axis"], mine["y_axis"], mine["invert_y"]) == (0, 1, True)
     assert not errors, errors
+    context.close()
+
+
+def test_the_display_is_refused_without_its_links_token(browser: Browser, server: Server):
+    context = browser.new_context(viewport={"width": 640, "height": 480})
+    page = context.new_page()
+    for address in ("/view/display/not-the-token/", "/view/display/"):
+        response = page.goto(server.base_url + address)
+        assert response is not None and response.status == 404, address
+        expect(page.get_by_text("Assistance:")).to_have_count(0)
+    # The view's WebSocket with a made-up token is closed before any scene is sent.
+    closed = page.evaluate(
+        """(url) => new Promise((resolve) => {
+            const ws = new WebSocket(url, ["viser-v" + "0"]);
+            let got = 0;
+            ws.onmessage = () => { got += 1; };
+            ws.onclose = (ev) => resolve({code: ev.code, got});
+            setTimeout(() => resolve({code: -1, got}), 10000);
+        })""",
+        server.base_url.replace("http://", "ws://") + "/view/display/not-the-token",
+    )
+    assert closed["got"] == 0 and closed["code"] != -1, closed
     context.close()

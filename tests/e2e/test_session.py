@@ -98,7 +98,7 @@ def test_a_whole_session_from_enrolment_to_export(
     if not SHOTS:
         # The 3D view is covered by the panel's own test; rendering it in software here
         # would only take the CPU the 8x clock needs.
-        panel.route(re.compile(rf"//[^/]+:{srv.viser_experimenter_port}/"), lambda r: r.abort())
+        panel.route(re.compile(r"/view/experimenter/"), lambda r: r.abort())
     panel.goto(srv.base_url + "/")
     panel.get_by_test_id("enrol-code").fill("P01")
     panel.get_by_test_id("enrol-seed").fill(str(SEED))
