@@ -322,6 +322,7 @@ def _settings(**flags: Any) -> Settings:
 def _cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn  # noqa: PLC0415
 
+    from backend.api.views import VIEW_MAX_MESSAGE_BYTES  # noqa: PLC0415
     from backend.control.realtime import raise_service_priority  # noqa: PLC0415
     from backend.main import create_app  # noqa: PLC0415
 
@@ -365,7 +366,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         create_app(settings),
         host=settings.host,
         port=settings.port,
-        ws_max_size=settings.ws_max_message_bytes,
+        # The input socket checks its own, smaller cap; the 3D views' relay checks theirs.
+        ws_max_size=max(settings.ws_max_message_bytes, VIEW_MAX_MESSAGE_BYTES),
         log_level="info" if args.verbose else "warning",
         timeout_graceful_shutdown=5,
     )
@@ -774,6 +776,16 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _summarise_repeated_warnings() -> None:
+    """One line every few seconds for a warning that repeats (``backend.log_summary``)."""
+    import atexit  # noqa: PLC0415
+
+    from backend.log_summary import flush_into, install  # noqa: PLC0415
+
+    for handler in logging.getLogger().handlers:
+        atexit.register(flush_into, install(handler), handler)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``soalab`` console script."""
     parser = build_parser()
@@ -782,6 +794,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         level=logging.INFO if args.verbose else logging.WARNING,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
+    _summarise_repeated_warnings()
     try:
         return int(args.func(args))
     except (SimError, ValueError, RobotError) as exc:
