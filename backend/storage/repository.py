@@ -213,7 +213,9 @@ class Repository:
                 stmt
             )
             for chunk in result.partitions():
-                a = np.array(chunk, dtype=float)  # None -> nan
+                # Plain tuples: numpy probes a Row for the array protocols, and each
+                # probe of a Row raises and catches inside SQLAlchemy (about 50x slower).
+                a = np.array([tuple(row) for row in chunk], dtype=float)  # None -> nan
                 if a.shape[0]:
                     measures.add(a[:, 0], a[:, 1], a[:, 2], a[:, 3:6], a[:, 6])
         return measures.result()
