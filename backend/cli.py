@@ -162,7 +162,11 @@ def _cmd_simulate_cohort(args: argparse.Namespace) -> int:
         return 0
     if args.participants is None or args.data_dir is None:
         raise ValueError("simulate cohort needs --participants N and --data-dir D")
-    from backend.simulation.cohort import run_cohort  # noqa: PLC0415
+    from backend.simulation.cohort import (  # noqa: PLC0415
+        PROGRESS_INTERVAL_S,
+        PROGRESS_LOG_INTERVAL_S,
+        run_cohort,
+    )
 
     url = _cohort_url(args.data_dir)
     tty = sys.stderr.isatty()
@@ -182,6 +186,7 @@ def _cmd_simulate_cohort(args: argparse.Namespace) -> int:
         resume=args.resume,
         control_rate_hz=args.control_rate_hz,
         progress=progress,
+        progress_interval_s=PROGRESS_INTERVAL_S if tty else PROGRESS_LOG_INTERVAL_S,
     )
     if tty:
         print(file=sys.stderr)

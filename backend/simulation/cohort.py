@@ -39,8 +39,13 @@ log = logging.getLogger(__name__)
 
 #: The simulated participants' codes: ``SIM001`` …
 CODE_PREFIX: Final = "SIM"
+#: How long a worker waits for SQLite's write lock (ms): K workers share one file, and on
+#: a loaded machine the other's commit can hold it longer than the service's default.
+WORKER_BUSY_TIMEOUT_MS: Final = 120_000
 #: How often the progress bar is redrawn (wall s).
 PROGRESS_INTERVAL_S: Final = 0.5
+#: How often a progress line is written when stderr is not a terminal (a log, wall s).
+PROGRESS_LOG_INTERVAL_S: Final = 15.0
 
 
 class CohortError(ValueError):
@@ -177,7 +182,7 @@ def _worker(
     profile = SimulationProfile.model_validate_json(profile_json)
     # Not ``DatabaseTrialStore.open``: that marks every running trial interrupted, the other
     # workers' too. The main process migrated the database and recovered it before we started.
-    engine = make_engine(url)
+    engine = make_engine(url, busy_timeout_ms=WORKER_BUSY_TIMEOUT_MS)
     store = DatabaseTrialStore(engine, SampleWriter(engine, interval_s=0.02))
     robot = TwinRobot(control_rate_hz=control_rate_hz)
     config = LoopConfig(rate_hz=robot.control_rate_hz)
@@ -285,13 +290,15 @@ def run_cohort(
     resume: bool = False,
     control_rate_hz: float = 500.0,
     progress: Callable[[str], None] | None = None,
+    progress_interval_s: float = PROGRESS_INTERVAL_S,
     stop: threading.Event | None = None,
 ) -> CohortResult:
     """Run the cohort into the database at ``url``; see the module docstring.
 
-    ``progress`` gets a one-line status every ``PROGRESS_INTERVAL_S`` (the CLI
-    draws it over itself on stderr). A ``KeyboardInterrupt`` (or ``stop`` set)
-    stops the workers cleanly and returns with ``completed`` False.
+    ``progress`` gets a one-line status every ``progress_interval_s`` and once
+    at the end (the CLI draws it over itself on a terminal's stderr). A
+    ``KeyboardInterrupt`` (or ``stop`` set) stops the workers cleanly and
+    returns with ``completed`` False.
     """
     if participants < 1:
         raise CohortError(f"a cohort needs at least 1 participant, got {participants}")
@@ -367,7 +374,7 @@ def run_cohort(
                     running.discard(i)
                     stop_event.set()
             now = time.perf_counter()
-            if now - last_draw >= PROGRESS_INTERVAL_S:
+            if now - last_draw >= progress_interval_s:
                 last_draw = now
                 draw()
     except KeyboardInterrupt:

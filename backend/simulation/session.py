@@ -10,9 +10,10 @@ tablet screen through the tablet's own functions (``tablet_screen`` and
 duplicates apply). It writes nothing to the tables itself.
 
 ``PacedClock`` is the simulated clock of a cohort: time jumps from tick to
-tick while a trial runs (as fast as the machine computes), and waits a little
-wall time at each tick between trials, so that an idle loop leaves the
-processor to the study service's database work.
+tick while a trial runs (as fast as the machine computes), and between trials
+waits one tick's wall time at each tick (the idle arm at real speed), so that an
+idle loop leaves the processor to the study service's database work: the
+closing of a trial, the tablet's answers and the next trial's set-up.
 """
 
 from __future__ import annotations
@@ -47,9 +48,14 @@ class SessionStuckError(RuntimeError):
 
 
 class PacedClock(SimulatedClock):
-    """Simulated time: jumps during a trial, waits ``idle_wall_s`` per tick between trials."""
+    """Simulated time: jumps during a trial, waits ``idle_wall_s`` per tick between trials.
 
-    def __init__(self, idle_wall_s: float = 0.0005) -> None:
+    The default is the service's tick (2 ms): with less, the idle arm's physics
+    took half a core from the closing of each trial (a fifth of the ticks of a
+    session were idle ones at 0.5 ms).
+    """
+
+    def __init__(self, idle_wall_s: float = 0.002) -> None:
         super().__init__()
         self.idle_wall_s = idle_wall_s
         #: Is a trial running now (set once the control service exists).
