@@ -191,13 +191,17 @@ class Runtime:
                 )
 
     def state(self) -> dict[str, Any]:
-        """The live state for the panel."""
+        """The live state for the panel, from memory only: it never waits.
+
+        The WebSocket pushes it to every page from the event loop that also
+        receives the joystick input, so it holds nothing that needs a round
+        trip (the 3D view's figures are a pipe round trip to its process, up to
+        ``STATS_TIMEOUT_S``: they are at ``/api/loop-stats``, served off the loop).
+        """
         out = self.service.snapshot()
         out["input"] = self.input
         if self.server_devices is not None:
             out["server_devices"] = self.server_devices.status
-        if self.view is not None:
-            out["view"] = self.view.stats()
         return out
 
     def set_input(self, name: InputName) -> None:

@@ -4,7 +4,8 @@ Protocol (JSON text messages):
 
 - page -> server ``{"type": "input", "x": .., "y": .., "twist": .., "grasp": .., "alpha": ..}``
   (axes in [-1, 1], alpha in [0, 1]; every field required), at the page's
-  frame rate; stamped with the time of receipt. Optional: ``"dial"``
+  frame rate; stamped with the time of receipt, taken the moment the message
+  is read off the socket (before it is parsed). Optional: ``"dial"``
   (``"relative"``, the default, or ``"absolute"``) and ``"dial_epoch"`` (the
   newest dial reset the page applied, from the state's ``dial.epoch``); see
   ``backend.inputs.hub``. No other fields.
@@ -13,6 +14,10 @@ Protocol (JSON text messages):
 - server -> page ``{"type": "lease", "driver": bool, "holder": id|null, "you": id}``
   whenever the lease changes; ``{"type": "state", ...}`` about 10 times a second;
   ``{"type": "error", "error": "..."}`` for each refused message.
+
+Nothing on this event loop may wait: it receives every page's joystick input,
+so the state push serves only what ``Runtime.state`` holds in memory (no
+round trip to the view process; its figures are at ``/api/loop-stats``).
 
 A malformed, unknown, out-of-range or non-driver message is refused with an
 error reply and logged as an ``input_rejected`` event (at most one event per
@@ -108,6 +113,7 @@ async def input_socket(websocket: WebSocket) -> None:
     try:
         while True:
             message = await websocket.receive()
+            t_received = runtime.service.clock.now()  # the earliest point: before any parsing
             if message["type"] == "websocket.disconnect":
                 break
             text = message.get("text")
@@ -122,7 +128,7 @@ async def input_socket(websocket: WebSocket) -> None:
                 rejections.add(f"message of {len(text.encode())} bytes exceeds {max_bytes}")
                 await websocket.close(code=1009, reason="message too big")
                 break
-            error = _handle(runtime, client, text)
+            error = _handle(runtime, client, text, t_received)
             if error is not None:
                 rejections.add(error)
                 await websocket.send_json({"type": "error", "error": error})
@@ -138,8 +144,11 @@ async def input_socket(websocket: WebSocket) -> None:
         hub.disconnect(client)
 
 
-def _handle(runtime: Runtime, client: str, text: str) -> str | None:  # noqa: PLR0911
-    """Apply one message; return an error text when it is refused."""
+def _handle(  # noqa: PLR0911
+    runtime: Runtime, client: str, text: str, t_received: float
+) -> str | None:
+    """Apply one message read at ``t_received`` (loop clock, s); return an error text
+    when it is refused."""
     hub = runtime.service.hub
     try:
         message: Any = json.loads(text)
@@ -150,7 +159,7 @@ def _handle(runtime: Runtime, client: str, text: str) -> str | None:  # noqa: PL
     kind = message.pop("type", None)
     try:
         if kind == "input":
-            hub.put(client, message)
+            hub.put(client, message, t_read=t_received)
         elif kind == "claim":
             force = message.pop("force", False)
             if message or not isinstance(force, bool):

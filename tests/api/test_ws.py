@@ -155,3 +155,30 @@ def test_only_the_lease_holder_drives_and_the_experimenter_can_take_over(client:
     changes = events(client, "lease_change")
     assert any(e["detail"]["reason"] == "taken over" for e in changes)
     client.post("/api/trials/current/stop")
+
+
+def test_the_state_push_never_waits_on_the_view_process(
+    client: TestClient, monkeypatch: pytest.MonkeyPatch
+):
+    """The push shares its event loop with the joystick input: no pipe round trip on it.
+
+    The view's figures (a round trip to its process, up to 250 ms) stay at
+    ``/api/loop-stats``, which the panel asks for off the input path.
+    """
+    rt = client.app.state.runtime
+    assert rt.view is not None
+    calls: list[float] = []
+    real_stats = rt.view.stats
+
+    def counted_stats(*args: object, **kwargs: object) -> dict:
+        calls.append(time.monotonic())
+        return real_stats(*args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(rt.view, "stats", counted_stats)
+    with client.websocket_connect("ws://127.0.0.1/ws/input?name=watcher") as ws:
+        pushes = [receive(ws, "state") for _ in range(8)]  # about 0.8 s of pushes
+    assert all("view" not in push for push in pushes)
+    assert calls == []
+    # The figures are still served where the panel reads them (and this test can fail).
+    assert client.get("/api/loop-stats").json()["view"]["alive"] is True
+    assert len(calls) == 1
