@@ -24,6 +24,7 @@ is used as it comes.
 from __future__ import annotations
 
 import dataclasses
+import math
 import threading
 from collections.abc import Callable, Mapping
 from typing import Any, Final
@@ -125,6 +126,9 @@ class InputHub:
         self._clients: set[str] = set()
         self._driver: str | None = None
         self._latest: InputState | None = None
+        #: When the hub took ``_latest`` (loop clock, s): its receipt, which for a
+        #: source stamping its own read time (``t_read``) comes after that read.
+        self._latest_received = math.nan
         self._dial_epoch = 0
         self._dial_alpha = 0.5
         self._dial_absolute: bool | None = None
@@ -203,7 +207,17 @@ class InputHub:
                 # put it, whatever the page still reads.
                 state = dataclasses.replace(state, alpha=self._dial_alpha)
             self._latest = state
+            self._latest_received = now
         return state
+
+    def latest_receipt(self) -> tuple[InputState | None, float]:
+        """The driver's newest input and when the hub took it (loop clock, s; NaN: none).
+
+        For the latency test: an input's ``t_read`` is when its source read it,
+        this is when it reached the hub.
+        """
+        with self._lock:
+            return self._latest, self._latest_received
 
     def drop_input(self, client: str) -> None:
         """Forget the newest input of ``client``, which keeps the lease (its device is gone).
