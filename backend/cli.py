@@ -9,6 +9,7 @@
 ``soalab bench loop`` the 500 Hz real-time loop's timing
 ``soalab bench sim``  a scripted trial as fast as possible (real-time factor)
 ``soalab bench limits`` the safety envelope against an adversarial input source
+``soalab bench latency`` stick steps end to end, stage by stage, to the display's page
 
 Human-readable figures go to stdout; with ``--json`` the last line of stdout
 is one JSON object with the same figures. Errors are one line on stderr and
@@ -428,6 +429,24 @@ def _cmd_bench_serve(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench_latency(args: argparse.Namespace) -> int:
+    from backend.bench_latency import LatencyBenchError, bench_latency  # noqa: PLC0415
+
+    try:
+        figures = bench_latency(
+            robot=args.robot,
+            input_name=args.input,
+            steps=args.steps,
+            stall_ms=args.stall_ms,
+            progress=lambda msg: print(msg, flush=True),
+        )
+    except LatencyBenchError as exc:
+        print(f"soalab: error: {exc}", file=sys.stderr)
+        return 1
+    _emit(figures, f"bench latency ({args.robot}, input {args.input})", args.json)
+    return 0
+
+
 def _cmd_bench_view(args: argparse.Namespace) -> int:
     from backend.view.bench import bench_view  # noqa: PLC0415
 
@@ -606,6 +625,26 @@ def build_parser() -> argparse.ArgumentParser:
     bsrv.add_argument("--seconds", type=_positive(float), default=30.0)
     bsrv.add_argument("--json", action="store_true", help="last stdout line: one JSON object")
     bsrv.set_defaults(func=_cmd_bench_serve)
+    blat = bench.add_parser(
+        "latency",
+        help="stick steps through the service to the participant display's page, per stage",
+    )
+    blat.add_argument("--robot", choices=("twin", "gen3-emulator"), default="twin")
+    blat.add_argument(
+        "--input",
+        choices=("page", "server"),
+        default="page",
+        help="page: a faked gamepad in the panel; server: synthetic evdev stick reports",
+    )
+    blat.add_argument("--steps", type=_positive(int), default=20)
+    blat.add_argument(
+        "--stall-ms",
+        type=float,
+        default=0.0,
+        help="block the event loop this long in every state push (shows a stall)",
+    )
+    blat.add_argument("--json", action="store_true", help="last stdout line: one JSON object")
+    blat.set_defaults(func=_cmd_bench_latency)
     bview = bench.add_parser("view", help="3D view frame times and their effect on the loop")
     bview.add_argument("--seconds", type=_positive(float), default=5.0)
     bview.add_argument("--json", action="store_true", help="last stdout line: one JSON object")
