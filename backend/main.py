@@ -71,6 +71,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     def panel() -> RedirectResponse:
         return RedirectResponse("/static/index.html")
 
+    @app.get("/favicon.ico", include_in_schema=False)
+    def favicon() -> FileResponse:
+        # Pages that name no icon (the analysis report, the API's own pages) get the
+        # panel's, where a browser looks for one: no 404 on each load.
+        return FileResponse(FRONTEND_DIR / "favicon.svg", media_type="image/svg+xml")
+
     @app.get("/tablet/{session_id}", include_in_schema=False)
     def tablet_page(session_id: int) -> FileResponse:
         return FileResponse(FRONTEND_DIR / "tablet.html", headers={"Cache-Control": "no-store"})

@@ -108,6 +108,7 @@ def test_open_routes_need_no_secret(fresh: TestClient):
     assert fresh.get("/", follow_redirects=True).status_code == 200
     assert fresh.get("/static/tablet.js").status_code == 200
     assert fresh.get("/tablet/1").status_code == 200
+    assert fresh.get("/favicon.ico").status_code == 200  # before any login, on every page
 
 
 # -- refusals -----------------------------------------------------------------------------

@@ -443,5 +443,9 @@ def test_loading_the_panel_finds_everything_it_asks_for(browser: Browser, server
     with server.api() as api:
         res = api.get(icon)
     assert res.status_code == 200 and res.headers["content-type"].startswith("image/svg+xml")
+    # A page that names none (the analysis report) gets the same icon where browsers look.
+    with server.api() as api:
+        guess = api.get("/favicon.ico")
+    assert guess.status_code == 200 and guess.content == res.content
     assert missing == [], missing
     context.close()
