@@ -165,6 +165,8 @@ class Gen3Config:
     close_timeout_s: float = 3.0
     #: A gripper that stops below this (%) has an object between its fingers.
     closed_empty_percent: float = 95.0
+    #: A gripper that closes further than this (%) during the lift has lost its object.
+    slip_percent: float = 5.0
     hold_s: float = 0.3
 
     def __post_init__(self) -> None:
@@ -179,6 +181,7 @@ class Gen3Config:
             "workspace_brake_s": self.workspace_brake_s > 0,
             "gripper_rate_hz": 0 < self.gripper_rate_hz <= 10,
             "gripper_deadband": 0 <= self.gripper_deadband < 0.5,
+            "slip_percent": 0 < self.slip_percent < 50,
         }
         bad = [name for name, ok in checks.items() if not ok]
         if bad:
@@ -269,6 +272,7 @@ class Gen3Robot(Robot):
         self._phase_t = 0.0
         self._hold_t: float | None = None
         self._object_held = False
+        self._held_percent = math.nan  # the gripper's position when it stopped on the object
         self._gripper_trace: deque[tuple[float, float]] = deque(maxlen=64)
         #: Counters for the panel and tests.
         self.watchdog_stops = 0
@@ -720,6 +724,7 @@ class Gen3Robot(Robot):
             if (elapsed >= cfg.close_min_s and still) or elapsed >= cfg.close_timeout_s:
                 # Stopped before fully closed: an object is between the fingers.
                 self._object_held = m.gripper_percent < cfg.closed_empty_percent
+                self._held_percent = m.gripper_percent
                 self._grasp_target = m.p + np.array([0.0, 0.0, tasks.LIFT_HEIGHT_M])
                 self._enter(GraspPhase.LIFT)
             return _ZERO
@@ -730,6 +735,13 @@ class Gen3Robot(Robot):
             ):
                 self._hold_t = now
             if self._hold_t is not None and now - self._hold_t >= cfg.hold_s:
+                # Still stopped where it closed on the object: it came up between the
+                # fingers. Closed further: it slipped out on the way up.
+                self._object_held = (
+                    self._object_held
+                    and m.gripper_percent < cfg.closed_empty_percent
+                    and m.gripper_percent - self._held_percent < cfg.slip_percent
+                )
                 self._grasp_succeeded = self._object_held
                 log.info(
                     "%s: grasp %s (gripper stopped at %.0f %%)",

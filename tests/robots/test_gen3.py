@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import mujoco
 import numpy as np
@@ -17,6 +17,7 @@ from backend.robots.gen3 import Gen3Config, Gen3Robot
 from backend.robots.kortex_emulator import EmulatorConfig
 from backend.robots.kortex_emulator.robot import EmulatedGen3
 from backend.robots.kortex_frames import rotation_vector
+from sim import scene, tasks
 
 PERIOD_S = 1.0 / 40.0
 #: Generous timeouts: a shared test machine can hold a thread off for 100+ ms, and these
@@ -267,6 +268,89 @@ def test_grasp_moves_forward_closes_and_judges_by_the_gripper(gen3):
     assert state.p_tcp[0] - p0[0] == pytest.approx(0.05, abs=0.01)  # forward ~5 cm
     assert state.p_tcp[2] - p0[2] == pytest.approx(0.05, abs=0.01)  # then lifted
     assert [d for _, _, d in gen3.arm.calls_named("SendGripperCommand")][-1] == 1.0
+
+
+def drive_to(robot: EmulatedGen3, goal: np.ndarray, timeout_s: float = 20.0) -> float:
+    """The loop's side: steer the TCP to ``goal`` (base, m) at 40 Hz; the distance left."""
+    end = time.monotonic() + timeout_s
+    dist = math.inf
+    while time.monotonic() < end:
+        err = goal - robot.read_state().p_tcp
+        dist = float(np.linalg.norm(err))
+        if dist < 5e-4:
+            break
+        robot.command_velocity(err / dist * min(0.1, 3.0 * dist), PERIOD_S)
+        time.sleep(PERIOD_S)
+    robot.command_velocity(np.zeros(3), PERIOD_S)
+    return dist
+
+
+def run_grasp(robot: EmulatedGen3, during_lift: Callable[[], None] | None = None) -> list:
+    """Start the grasp and give the loop's zero commands until it ends; the phases seen."""
+    assert robot.start_grasp()
+    phases: list[GraspPhase] = []
+    end = time.monotonic() + 15.0
+    while time.monotonic() < end and not robot.read_state().grasp_phase.finished:
+        phase = robot.read_state().grasp_phase
+        if not phases or phases[-1] is not phase:
+            phases.append(phase)
+            if phase is GraspPhase.LIFT and during_lift is not None:
+                during_lift()
+        robot.command_velocity(np.zeros(3), PERIOD_S)
+        time.sleep(PERIOD_S)
+    return phases
+
+
+@pytest.mark.parametrize(("task", "goal"), [("cylinder", "far"), ("golf_ball", "near")])
+def test_grasp_from_the_pre_grasp_pose_is_judged_by_where_the_gripper_stopped(
+    gen3: EmulatedGen3, task: str, goal: str
+):
+    # The emulator's gripper under the twin's physics: closed on the object it stops short
+    # of closed, and the driver's verdict from that position is what happened to the object.
+    gen3.reset(task, goal)
+    assert drive_to(gen3, tasks.goal_position(task, goal)) < 1e-3
+    time.sleep(0.3)  # settle: the grasp starts from rest, as after a participant's stop
+    twin = gen3.arm.twin
+    obj_z = float(twin.object_position()[2])
+    p0 = gen3.read_state().p_tcp
+    phases = run_grasp(gen3)
+    state = gen3.read_state()
+    assert phases == [GraspPhase.APPROACH, GraspPhase.CLOSE, GraspPhase.LIFT]
+    assert state.p_tcp[0] - p0[0] == pytest.approx(tasks.APPROACH_DISTANCE_M, abs=0.01)
+    assert state.p_tcp[2] - p0[2] == pytest.approx(tasks.LIFT_HEIGHT_M, abs=0.01)
+    lifted = float(twin.object_position()[2]) - obj_z > 0.03
+    assert state.grasp_succeeded is lifted  # the verdict is what happened to the object
+    if task == "cylinder":  # a parallel pinch on the cylinder holds
+        assert lifted and state.grasp_phase is GraspPhase.SUCCEEDED
+    if lifted:  # stopped on the object: the opening the driver reports is its width
+        width = 2 * tasks.get_task(task).object.size_m[0]
+        assert state.gripper_opening == pytest.approx(width, abs=0.006)
+    assert [d for _, _, d in gen3.arm.calls_named("SendGripperCommand")][-1] == 1.0
+
+
+def test_an_object_that_slips_out_during_the_lift_is_a_failed_grasp(gen3: EmulatedGen3):
+    # Closed on the cylinder (the verdict so far: held); then it is gone from between the
+    # fingers on the way up: they close fully, and the grasp fails.
+    gen3.reset("cylinder", "far")
+    assert drive_to(gen3, tasks.goal_position("cylinder", "far")) < 1e-3
+    twin = gen3.arm.twin
+    closed_on: list[float] = []
+
+    def take_the_object_away() -> None:
+        closed_on.append(gen3.read_state().gripper_opening)
+        with gen3.arm._lock:  # the physics thread's lock: between two steps
+            m, d = twin.model, twin.data
+            body = m.body(scene.OBJECT_BODY).id
+            qpos = m.jnt_qposadr[m.body_jntadr[body]]
+            d.qpos[qpos : qpos + 3] += np.array([0.0, 0.3, 0.0])
+            d.qvel[m.jnt_dofadr[m.body_jntadr[body]] :][:6] = 0.0
+
+    phases = run_grasp(gen3, during_lift=take_the_object_away)
+    state = gen3.read_state()
+    assert phases == [GraspPhase.APPROACH, GraspPhase.CLOSE, GraspPhase.LIFT]
+    assert closed_on and closed_on[0] > 0.05  # it had stopped on the 7.5 cm cylinder
+    assert state.grasp_phase is GraspPhase.FAILED and state.grasp_succeeded is False
+    assert state.gripper_opening < 0.01
 
 
 def test_missing_kortex_api_gives_one_clear_message(monkeypatch):
