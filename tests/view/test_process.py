@@ -38,7 +38,9 @@ def children() -> set[int | None]:
 def tick(alpha: float, a_user: tuple[float, float, float], p_tcp: np.ndarray) -> SimpleNamespace:
     """What the view reads of a control tick's sample."""
     v = np.asarray(a_user, dtype=float)
-    return SimpleNamespace(alpha=alpha, p_tcp=p_tcp, a_user=v, a_robot=-0.5 * v, a_out=0.5 * v)
+    return SimpleNamespace(
+        alpha=alpha, p_tcp=p_tcp, a_user=v, a_robot=-0.5 * v, a_out=0.5 * v, goal_posterior=()
+    )
 
 
 def drive(
@@ -59,7 +61,8 @@ def drive(
 
 def settled(view: ViewProcess) -> bool:
     """Whether the view process's displays were handed the newest frame written."""
-    return view.stats()["last_frame_shown"] == view.channel.frames_written
+    # (a view too busy to answer in time has no figures yet: not settled, ask again)
+    return view.stats().get("last_frame_shown") == view.channel.frames_written
 
 
 @pytest.fixture(scope="module")
