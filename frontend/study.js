@@ -168,6 +168,10 @@
     const dial = view.dial_start_problem;
     $("s-dial").textContent = dial ? dial.charAt(0).toUpperCase() + dial.slice(1) : "";
     $("s-dial").hidden = !dial;
+    // The record of a trial these questions rate is not whole: say what, offer the re-run.
+    const record = view.record_check && !view.record_check.whole ? view.record_check.problem : "";
+    $("s-record").textContent = record ? `Record not whole: ${record}` : "";
+    $("s-record").hidden = !record;
     const actions = [...view.actions];
     if (dial && actions.includes("start_trial")) actions.push("start_trial_override");
     actionButtons(actions);

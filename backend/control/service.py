@@ -220,8 +220,12 @@ class _RunningTrial:
     trial_id: int
     spec: TrialSpec
     started_t: float
+    #: The loop's missed-tick count when the trial started.
+    missed_at_start: int = 0
     theta_sum: float = 0.0
     theta_n: int = 0
+    #: Samples handed to the trial's recorder (the trial proper).
+    samples: int = 0
 
 
 class ControlService:
@@ -504,7 +508,9 @@ class ControlService:
             self._recorder.target = recorder
             self.loop.before_start = False
             self.loop.restart_ticks()
-            self._trial = _RunningTrial(trial_id, spec, self.clock.now())
+            self._trial = _RunningTrial(
+                trial_id, spec, self.clock.now(), missed_at_start=self.run_stats.missed_ticks
+            )
             self._prev = None
             self._gate.open = True
             self.store.add_event(
@@ -699,7 +705,16 @@ class ControlService:
             EventKind.TRIAL_END,
             trial_id=trial.trial_id,
             t=self.clock.now(),
-            detail={"status": status, "grasp_success": grasp_success},
+            detail={
+                "status": status,
+                "grasp_success": grasp_success,
+                # What the record must hold (backend.storage.record_check): the samples the
+                # loop handed to the trial's recorder, and the ticks it missed meanwhile.
+                "samples": trial.samples,
+                "missed_ticks": self.run_stats.missed_ticks - trial.missed_at_start,
+                # How much faster than the wall the loop's time ran (a rehearsal: > 1).
+                "clock_speed": float(getattr(self.clock, "speed", 1.0)),
+            },
         )
         self._finishing.put((trial.trial_id, status, grasp_success, self._first_close_verdict()))
         return trial.trial_id
@@ -713,6 +728,8 @@ class ControlService:
             return None
 
     def _on_tick(self, s: Sample) -> None:
+        if self._trial is not None:  # the loop recorded ``s`` into the trial's recorder
+            self._trial.samples += 1
         for listener in self._tick_listeners:  # a snapshot: the list is replaced, not mutated
             try:
                 listener(s)

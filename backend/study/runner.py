@@ -12,7 +12,9 @@ A session is at one step of its plan (``step_index``) and that step is at one
 - ``interrupted``: the trial was stopped, e-stopped or cut by a restart: *re-run*
   it (a logged deviation with a reason) or *skip* it.
 - ``awaiting_tablet``: a survey step waits for the tablet; it leaves when every
-  screen is saved (``survey_completed``).
+  screen is saved (``survey_completed``), or by *re-run* back to a trial it rates
+  whose record is not whole (the service checks it and says which trial:
+  ``Action.back_to``).
 - ``done``: past the last step (the session is completed).
 
 Everywhere but ``running`` the experimenter may *skip* the step (with a
@@ -91,6 +93,8 @@ class Action:
     #: ``trial_ended``: the trial's status (ok, aborted, interrupted) and the robot's verdict.
     status: str | None = None
     grasp_success: bool | None = None
+    #: ``rerun`` from a survey: the index of the trial step to run again, and its attempt.
+    back_to: tuple[int, int] | None = None
 
 
 @dataclass(frozen=True)
@@ -255,6 +259,23 @@ def apply(plan: Plan, state: SessionState, action: Action) -> Transition:  # noq
             proposed_success=None,
         )
         return _go(state, new, action, step, deviation="repeat")
+    if name == "rerun" and state.stage == "awaiting_tablet" and action.back_to is not None:
+        index, attempt = action.back_to
+        if not (0 <= index < state.step_index and plan.steps[index].kind == "trial"):
+            raise TransitionError(
+                f"cannot re-run step {index + 1} from {where}: not a trial before it"
+            )
+        if attempt < 1:
+            raise TransitionError(f"a re-run's attempt counts from 1, got {attempt}")
+        new = dataclasses.replace(
+            state,
+            step_index=index,
+            stage=SessionStage.READY,
+            attempt=attempt,
+            trial_id=None,
+            proposed_success=None,
+        )
+        return _go(state, new, action, step, deviation="rerun")
     if name == "rerun":
         if state.stage not in ("interrupted", "review"):
             raise TransitionError(
@@ -343,6 +364,8 @@ def _go(
     if action.name == "trial_ended":
         detail["status"] = action.status
         detail["grasp_success"] = action.grasp_success
+    if action.back_to is not None:
+        detail["rerun_step_index"], detail["rerun_attempt"] = action.back_to
     if action.name == "confirm":
         detail["success"] = action.success
         detail["proposed_success"] = old.proposed_success

@@ -19,6 +19,13 @@ absolute knob away from the initial alpha, *start* is refused with what to do
 (``dial_start_problem`` in the view); the experimenter may start anyway with
 ``override_dial`` and a reason, a logged deviation (``dial_not_at_start``).
 
+The record before a survey: the tablet shows the questions about a trial (a
+perception round's comparison and sense-of-agency items) only when the record
+of every trial they rate is whole (``backend.storage.record_check``). If one is
+not, the panel's view says what is wrong (``record_check``) and offers *re-run*
+(with a reason, a logged deviation): the session goes back to the first such
+trial's step, at its next attempt; the tablet waits meanwhile.
+
 The tablet holds a token scoped to one session (only its SHA-256 is stored;
 pairing again replaces it). It sees the current question set of its session
 and nothing else.
@@ -40,6 +47,7 @@ from sqlalchemy.exc import IntegrityError
 
 from backend.control.assistance import Assistance
 from backend.control.service import ControlService, DialNotAtStartError, ServiceError, TrialSpec
+from backend.storage.record_check import RecordCheck, check_record
 from backend.study import runner
 from backend.study.instruments import INSTRUMENTS, AnswerError, score, validate_answers
 from backend.study.plan import (
@@ -149,6 +157,24 @@ def public_step(step: Step, state: SessionState) -> dict[str, Any]:
 def screen_key(step_id: str, instrument: str) -> str:
     """The id of one tablet screen: a survey step's instrument."""
     return f"{step_id}#{instrument}"
+
+
+def rated_steps(plan: Plan, step: Step) -> list[Step]:
+    """The trial steps a survey step's questions are about, in plan order.
+
+    A perception round's survey compares the round's two trials and asks the
+    sense-of-agency items about the second; another survey rates its
+    ``about_step``; a survey about no trial (demographics) rates none.
+    """
+    if step.kind != "survey" or step.about_step is None:
+        return []
+    if step.round is not None:
+        return [
+            s
+            for s in plan.steps
+            if s.kind == "trial" and s.phase == step.phase and s.round == step.round
+        ]
+    return [plan.step(step.about_step)]
 
 
 class StudyService:
@@ -317,6 +343,10 @@ class StudyService:
             actions = [a for a in actions if a != "unblind"]  # only where α is blind
         if state.stage == "running" and not state.paused:
             actions.insert(0, "stop_trial")
+        record = self._record_check(row)
+        blocked = record is not None and not record["whole"]
+        if blocked and not state.paused:
+            actions.insert(0, "rerun")
         skipped = {
             e["detail"].get("step")
             for e in self.store.events(session_id, limit=10_000, kind=EventKind.DEVIATION)
@@ -359,7 +389,8 @@ class StudyService:
             "phase": step.phase if step else None,
             "phase_title": PHASES[step.phase] if step else None,
             "step": public_step(step, state) if step else None,
-            "guidance": _guidance(step, state),
+            "guidance": _guidance(step, state, blocked=blocked),
+            "record_check": record,
             "dial_start_problem": self._dial_start_problem(step, state),
             "actions": actions,
             "tablet": self._tablet_progress(row),
@@ -400,10 +431,85 @@ class StudyService:
                 self._stop_trial(row)
             elif name == "start_trial":
                 self._start_trial(row, override_dial=override_dial, reason=reason)
+            elif name == "rerun" and row.state.stage == "awaiting_tablet":
+                self._rerun_from_survey(row, reason)
             else:
                 self._transition(row, Action(name, reason=reason, success=success))
             self._sync_arm(session_id)
         return self.view(session_id)
+
+    def check_records(self, row: SessionRow) -> list[tuple[Step, RecordCheck]]:
+        """The record check of each trial the session's open survey rates (its accepted run).
+
+        Empty unless the session awaits the tablet at a survey about trials; a rated
+        step without an accepted trial (skipped) has nothing to check.
+        """
+        step = runner.current_step(row.plan, row.state)
+        if step is None or row.state.stage != "awaiting_tablet":
+            return []
+        out = []
+        for rated in rated_steps(row.plan, step):
+            trial_id = self.store.accepted_trial(row.id, rated.id)
+            if trial_id is None:
+                continue
+            check = check_record(self.store.engine, trial_id)  # one query: checked each time
+            if not check.whole:
+                log.warning(
+                    "session %d: the record of trial %d (%s) is not whole: %s",
+                    row.id,
+                    trial_id,
+                    rated.id,
+                    "; ".join(check.problems),
+                )
+            out.append((rated, check))
+        return out
+
+    def _record_check(self, row: SessionRow) -> dict[str, Any] | None:
+        """What the panel shows of the open survey's record check (None: no survey about trials)."""
+        checks = self.check_records(row)
+        if not checks:
+            return None
+        broken = [(step, check) for step, check in checks if not check.whole]
+        return {
+            "whole": not broken,
+            "trials": [{"step": step.id, **check.to_json()} for step, check in checks],
+            "rerun_step": broken[0][0].id if broken else None,
+            "problem": "; ".join(
+                f"trial {check.trial_id} ({step.title}): {', '.join(check.problems)}"
+                for step, check in broken
+            )
+            or None,
+        }
+
+    def _survey_blocked(self, row: SessionRow) -> str | None:
+        """Why the open survey may not be answered yet (a rated record is not whole), or None."""
+        record = self._record_check(row)
+        return None if record is None or record["whole"] else record["problem"]
+
+    def _rerun_from_survey(self, row: SessionRow, reason: str | None) -> None:
+        """Back to the first rated trial whose record is not whole, at its next attempt."""
+        record = self._record_check(row)
+        if record is None or record["whole"]:
+            raise ConflictError(
+                "the records of the trials this survey rates are whole: nothing to re-run; "
+                "wait for the participant's answers on the tablet"
+            )
+        step = row.plan.step(record["rerun_step"])
+        attempts = [
+            t["attempt"] or 0 for t in self.store.session_trials(row.id) if t["step"] == step.id
+        ]
+        action = Action("rerun", reason=reason, back_to=(step.index, max(attempts, default=0) + 1))
+        broken = runner.Record(
+            EventKind.DEVIATION,
+            {
+                "action": "rerun",
+                "step": step.id,
+                "deviation": "record_not_whole",
+                "problem": record["problem"],
+                "reason": reason,
+            },
+        )
+        self._transition(row, action, [broken])
 
     def _spec(self, step: Step, state: SessionState) -> TrialSpec:
         """The control service's request for trial step ``step``."""
@@ -653,6 +759,12 @@ class StudyService:
         pending = self._pending_instruments(row, step)
         if not pending:  # every screen saved; the transition is stored with the last one
             return {"state": "waiting", "message": "Thank you. Please wait."}
+        if self._survey_blocked(row) is not None:  # the panel says why; the tablet waits
+            return {
+                "state": "waiting",
+                "message": "Thank you. Please wait; the experimenter will let you know "
+                "when there are questions.",
+            }
         instrument = INSTRUMENTS[pending[0]]
         number = len(step.instruments) - len(pending) + 1
         return {
@@ -706,6 +818,12 @@ class StudyService:
                 or row.state.paused
             ):
                 raise ConflictError("these questions are not open now")
+            blocked = self._survey_blocked(row)
+            if blocked is not None:
+                raise ConflictError(
+                    f"these questions are not open: the record of a trial they rate is not "
+                    f"whole ({blocked}); re-run it first"
+                )
             if instrument_hash != instrument.hash:
                 raise ConflictError(
                     "the questionnaire was changed since the tablet loaded it; reload the page"
@@ -757,7 +875,7 @@ class StudyService:
         return out
 
 
-def _guidance(step: Step | None, state: SessionState) -> dict[str, Any]:
+def _guidance(step: Step | None, state: SessionState, *, blocked: bool = False) -> dict[str, Any]:
     """What the experimenter does now, in words."""
     if step is None:
         return {"headline": "The session is completed. Export the data from the panel."}
@@ -773,6 +891,11 @@ def _guidance(step: Step | None, state: SessionState) -> dict[str, Any]:
         ("survey", "awaiting_tablet"): "Hand over the tablet and wait for the answers.",
     }
     headline = headlines.get((step.kind, state.stage), state.stage)
+    if blocked:
+        headline = (
+            "The record of a trial these questions rate is not whole (see below): re-run it "
+            "(say why) before the participant rates it."
+        )
     proposal = None
     if state.stage == "review":
         proposal = (
