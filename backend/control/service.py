@@ -530,7 +530,11 @@ class ControlService:
                     t=t,
                     detail={**change, "before_start": True},
                 )
-            self._trials.start(RunningTrial(trial_id, spec, self.clock.now()))
+            self._trials.start(
+                RunningTrial(
+                    trial_id, spec, self.clock.now(), missed_at_start=self.run_stats.missed_ticks
+                )
+            )
             self._recorder.target = recorder
             self.loop.before_start = False
             self.loop.restart_ticks()
@@ -732,7 +736,16 @@ class ControlService:
             EventKind.TRIAL_END,
             trial_id=trial.trial_id,
             t=self.clock.now(),
-            detail={"status": status, "grasp_success": grasp_success},
+            detail={
+                "status": status,
+                "grasp_success": grasp_success,
+                # What the record must hold (backend.storage.record_check): the samples the
+                # loop handed to the trial's recorder, and the ticks it missed meanwhile.
+                "samples": trial.samples,
+                "missed_ticks": self.run_stats.missed_ticks - trial.missed_at_start,
+                # How much faster than the wall the loop's time ran (a rehearsal: > 1).
+                "clock_speed": float(getattr(self.clock, "speed", 1.0)),
+            },
         )
         self._finishing.put((trial.trial_id, status, grasp_success, self._first_close_verdict()))
         return trial.trial_id
@@ -746,6 +759,8 @@ class ControlService:
             return None
 
     def _on_tick(self, s: Sample) -> None:
+        if self._trial is not None:  # the loop recorded ``s`` into the trial's recorder
+            self._trial.samples += 1
         for listener in self._tick_listeners:  # a snapshot: the list is replaced, not mutated
             try:
                 listener(s)

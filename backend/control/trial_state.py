@@ -106,8 +106,12 @@ class RunningTrial(Generic[SpecT]):
     trial_id: int
     spec: SpecT
     started_t: float
+    #: The loop's missed-tick count when the trial started.
+    missed_at_start: int = 0
     theta_sum: float = 0.0
     theta_n: int = 0
+    #: Samples handed to the trial's recorder (the trial proper).
+    samples: int = 0
 
     def add_theta_d(self, theta_d_rad: float) -> None:
         """Count one tick's disagreement angle into the trial's mean (NaN: not counted)."""
