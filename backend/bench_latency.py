@@ -184,7 +184,7 @@ def _display_worker(display: Any, timeout_s: float = 120.0) -> Any:
                     WORKER_PROBE
                 ):
                     return worker
-        time.sleep(0.1)
+        display.wait_for_timeout(100)  # not time.sleep: Playwright takes in its events here
     raise LatencyBenchError(
         f"the participant display's page started no worker within {timeout_s} s"
     )
