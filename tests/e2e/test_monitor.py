@@ -9,12 +9,13 @@ photographed (the README's picture).
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 from playwright.sync_api import Browser, Page, expect
 
-from tests.e2e.conftest import Server
+from tests.e2e.conftest import Server, start_server
 
 SHOTS = os.environ.get("SOALAB_SCREENSHOT_DIR")
 
@@ -62,6 +63,16 @@ MEASURE = """() => {
 
 #: Generous: a page drawing viser in software on a loaded machine answers slowly.
 PAGE_TIMEOUT_MS = 120_000
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    """The service, given longer to come up: its view process draws two scenes first."""
+    root = tmp_path_factory.mktemp("monitor")
+    srv = start_server(root / "data", root / "server.log", timeout_s=300.0)
+    yield srv
+    code = srv.stop()
+    assert code == 0, f"server exited with {code} on SIGTERM:\n{srv.log()}"
 
 
 def set_alpha(server: Server, alpha: float) -> None:
@@ -128,17 +139,28 @@ def test_the_full_screen_button_puts_the_monitor_full_screen_and_hides_itself(
     set_alpha(server, 0.6)
     page = open_monitor(browser, server, 1280, 720)
     shows(page, "60 %")
-    button = page.get_by_test_id("fullscreen")
-    expect(button).to_be_visible(timeout=PAGE_TIMEOUT_MS)
-    button.click()
-    page.wait_for_function("document.fullscreenElement === document.documentElement")
-    expect(button).to_be_hidden(timeout=PAGE_TIMEOUT_MS)
-    m = shows(page, "60 %")
-    assert m["foreign"] == [] and m["font_px"] >= 48
     if SHOTS:
         page.wait_for_timeout(3000)  # software WebGL draws the scene in about a second
         Path(SHOTS).mkdir(parents=True, exist_ok=True)
         page.screenshot(path=str(Path(SHOTS) / "participant-display.png"))
+    # On top of everything, where a click lands on it.
+    on_top = page.evaluate(
+        """() => { const b = document.querySelector('[data-testid=fullscreen]');
+        const r = b.getBoundingClientRect();
+        return document.elementFromPoint(r.x + r.width / 2, r.y + r.height / 2) === b; }"""
+    )
+    assert on_top
+    # The button's own click handler (run with the user activation the browser asks for:
+    # a pointer click on this machine's software-drawn page waits minutes for its turn).
+    page.evaluate("document.querySelector('[data-testid=fullscreen]').click()")
+    page.wait_for_function("document.fullscreenElement === document.documentElement")
+    hidden = page.evaluate(
+        "getComputedStyle(document.querySelector('[data-testid=fullscreen]')).display"
+    )
+    assert hidden == "none"
+    m = page.evaluate(MEASURE)
+    assert m["text"] == "60 %" and m["foreign"] == [] and m["font_px"] >= 48
+    page.evaluate("document.exitFullscreen()")
     with server.api() as api:
         api.post("/api/trials/current/stop", json={"status": "aborted"})
     page.context.close()
