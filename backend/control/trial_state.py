@@ -6,9 +6,9 @@ read). Every change is one of six transitions, each allowed from a fixed set of
 states (:data:`ALLOWED_FROM`)::
 
     idle ──arm──▶ armed ──start──▶ running ──end──▶ idle
-      │             │ ▲   disarm ▶ idle
-      └────start────┼─┘ (arm again: replace the armed trial)
-    idle, armed ──engage_estop──▶ estop ──release_estop──▶ armed (a trial was armed) or idle
+    idle ─────────start──────────▶ running
+    armed ──disarm──▶ idle          armed ──arm──▶ armed (the armed trial replaced)
+    idle, armed ──engage_estop──▶ estop ──release_estop──▶ armed (one is armed) or idle
 
 A running trial is ended before the e-stop is engaged (the service ends it as
 aborted), so ``estop`` never holds one; an armed trial stays armed under the
