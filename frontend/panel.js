@@ -98,6 +98,54 @@
     say(r.cleared ? `robot faults cleared (were: ${r.cleared})` : "robot: no fault to clear", true);
   }));
 
+  // --- the agency monitor: θd and α over the running trial (blind: nothing kept) ----------
+  const SVG_NS = "http://www.w3.org/2000/svg";
+  const monitor = { trial: null, points: [] };
+  function svgLine(svg, testid, color, pts) {
+    const line = document.createElementNS(SVG_NS, "polyline");
+    line.setAttribute("fill", "none");
+    line.setAttribute("stroke", color);
+    line.setAttribute("stroke-width", "1.5");
+    line.setAttribute("points", pts.join(" "));
+    line.dataset.testid = testid;
+    line.dataset.n = String(pts.length);
+    svg.append(line);
+  }
+  function drawMonitor() {
+    const svg = $("m-live"), W = 300, H = 110, pad = 4;
+    svg.innerHTML = "";
+    const frame = document.createElementNS(SVG_NS, "rect");
+    Object.entries({ x: 0.5, y: 0.5, width: W - 1, height: H - 1, fill: "none", stroke: "#bbb" })
+      .forEach(([k, v]) => frame.setAttribute(k, v));
+    svg.append(frame);
+    const pts = monitor.points;
+    const t0 = pts.length ? pts[0][0] : 0;
+    const span = pts.length ? Math.max(pts[pts.length - 1][0] - t0, 1) : 1;
+    const x = (t) => (pad + (W - 2 * pad) * (t - t0) / span).toFixed(1);
+    const y = (v) => (H - pad - (H - 2 * pad) * Math.min(Math.max(v, 0), 1)).toFixed(1);
+    const theta = [], alpha = [];
+    for (const [t, th, a] of pts) {
+      if (th !== null && th !== undefined) theta.push(`${x(t)},${y(th / (Math.PI / 2))}`);
+      if (a !== null && a !== undefined) alpha.push(`${x(t)},${y(a)}`);
+    }
+    svgLine(svg, "monitor-theta", "#c0392b", theta);
+    svgLine(svg, "monitor-alpha", "#2471a3", alpha);
+  }
+  function updateMonitor(s) {
+    const id = s.trial ? s.trial.id : null;
+    if (id !== null && id !== monitor.trial) { monitor.trial = id; monitor.points = []; }
+    const blind = Boolean(s.alpha_blinded);
+    if (blind) monitor.points = [];  // nothing α could be read from is kept
+    else if (id !== null && typeof s.t === "number") {
+      monitor.points.push([s.t, s.theta_d_rad, s.alpha]);
+      if (monitor.points.length > 2000) monitor.points.splice(0, monitor.points.length - 2000);
+    }
+    $("m-blind").hidden = !blind;
+    $("m-proxy").textContent = s.trial ? deg(s.trial.theta_d_mean_rad) : "–";
+    drawMonitor();
+  }
+  window.soaMonitor = { points: () => monitor.points.length, trial: () => monitor.trial };
+
   // --- live state -----------------------------------------------------------------------
   let lastTrialId = null;
   function showState(s) {
@@ -132,6 +180,7 @@
     $("l-grasp").classList.toggle("refused", Boolean(s.grasp_refused));
     $("l-driver").textContent = (s.driver || "nobody") + serverDevicesText(s.server_devices);
     if (s.input && document.activeElement !== $("input-choice")) $("input-choice").value = s.input;
+    updateMonitor(s);
     const trialId = s.trial ? s.trial.id : null;
     if (trialId !== lastTrialId) { lastTrialId = trialId; refreshTrials(); }
   }

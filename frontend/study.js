@@ -145,6 +145,39 @@
     return parts.join(" · ");
   }
 
+  // RQ4 live: each rated trial's mean θd (x, 0–90°) against its mean SoA score (y, 1–5).
+  function drawAgency(agency) {
+    const NS = "http://www.w3.org/2000/svg", W = 240, H = 150, pad = 18;
+    const svg = $("s-rq4");
+    const points = agency ? agency.points : [];
+    const key = JSON.stringify(agency);
+    if (svg.dataset.key === key) return;
+    svg.dataset.key = key;
+    svg.innerHTML = "";
+    const add = (tag, attrs, text) => {
+      const e = document.createElementNS(NS, tag);
+      for (const [k, v] of Object.entries(attrs)) e.setAttribute(k, v);
+      if (text) e.textContent = text;
+      svg.append(e);
+      return e;
+    };
+    add("rect", { x: pad, y: 2, width: W - pad - 2, height: H - pad - 2, fill: "none", stroke: "#bbb" });
+    add("text", { x: W / 2, y: H - 3, "font-size": 9, "text-anchor": "middle" }, "mean θd (°)");
+    add("text", { x: 2, y: 10, "font-size": 9 }, "SoA");
+    for (const p of points) {
+      if (p.theta_d_mean_rad === null) continue;
+      const deg = p.theta_d_mean_rad * 180 / Math.PI;
+      const cx = pad + (W - pad - 2) * Math.min(deg / 90, 1);
+      const cy = 2 + (H - pad - 2) * (1 - (p.soa_mean - 1) / 4);
+      const dot = add("circle", { cx: cx.toFixed(1), cy: cy.toFixed(1), r: 3.5, fill: "#2471a3" });
+      dot.dataset.testid = "rq4-point";
+      add("title", {}, `trial ${p.trial_id}: θd ${deg.toFixed(1)}°, SoA ${p.soa_mean.toFixed(2)}`);
+    }
+    const hidden = agency ? agency.hidden : 0;
+    $("s-rq4-note").textContent = `${points.length} rated trial(s) shown` +
+      (hidden ? `; ${hidden} perception-test trial(s) hidden while α is blind` : "");
+  }
+
   function render() {
     const card = $("session");
     if (!view) { card.hidden = true; return; }
@@ -168,6 +201,7 @@
     const dial = view.dial_start_problem;
     $("s-dial").textContent = dial ? dial.charAt(0).toUpperCase() + dial.slice(1) : "";
     $("s-dial").hidden = !dial;
+    drawAgency(view.agency);
     // The record of a trial these questions rate is not whole: say what, offer the re-run.
     const record = view.record_check && !view.record_check.whole ? view.record_check.problem : "";
     $("s-record").textContent = record ? `Record not whole: ${record}` : "";

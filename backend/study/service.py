@@ -391,6 +391,7 @@ class StudyService:
             "step": public_step(step, state) if step else None,
             "guidance": _guidance(step, state, blocked=blocked),
             "record_check": record,
+            "agency": self.agency_points(row),
             "dial_start_problem": self._dial_start_problem(step, state),
             "actions": actions,
             "tablet": self._tablet_progress(row),
@@ -437,6 +438,34 @@ class StudyService:
                 self._transition(row, Action(name, reason=reason, success=success))
             self._sync_arm(session_id)
         return self.view(session_id)
+
+    def agency_points(self, row: SessionRow) -> dict[str, Any]:
+        """Each rated trial's agency proxy (its mean theta_d) against its SoA answers so far.
+
+        RQ4 live: one point per trial the participant rated on the ``soa`` items
+        (the mean of the four scored items, 1-5). Blinding as in ``mask_trials``:
+        the proxy of a perception-test trial grows with alpha, so its points are
+        only counted (``hidden``) while the session is not unblinded.
+        """
+        soa: dict[int, list[float]] = {}
+        for a in self.store.answers(row.id):
+            if a["instrument"] == "soa" and a["trial_id"] is not None and a["score"] is not None:
+                soa.setdefault(int(a["trial_id"]), []).append(float(a["score"]))
+        points, hidden = [], 0
+        proxies = self.store.trial_proxies(list(soa))
+        for trial_id, scores in soa.items():
+            phase, proxy = proxies.get(trial_id, (None, None))
+            if phase == "perception" and not row.state.unblinded:
+                hidden += 1
+                continue
+            points.append(
+                {
+                    "trial_id": trial_id,
+                    "theta_d_mean_rad": proxy,
+                    "soa_mean": sum(scores) / len(scores),
+                }
+            )
+        return {"points": points, "hidden": hidden}
 
     def check_records(self, row: SessionRow) -> list[tuple[Step, RecordCheck]]:
         """The record check of each trial the session's open survey rates (its accepted run).

@@ -305,6 +305,16 @@ class StudyStore:
             ).all()
         return [r._asdict() for r in rows]
 
+    def trial_proxies(self, trial_ids: list[int]) -> dict[int, tuple[str | None, float | None]]:
+        """Each trial's phase and agency proxy (its mean theta_d, rad)."""
+        if not trial_ids:
+            return {}
+        with self.engine.connect() as conn:
+            rows = conn.execute(
+                select(Trial.id, Trial.phase, Trial.theta_d_mean_rad).where(Trial.id.in_(trial_ids))
+            ).all()
+        return {int(r.id): (r.phase, r.theta_d_mean_rad) for r in rows}
+
     def accepted_trial(self, session_id: int, step_id: str) -> int | None:
         """The newest confirmed trial of a step (the one a survey asks about), or None."""
         with self.engine.connect() as conn:
