@@ -3,6 +3,7 @@
 ``soalab serve``      the study service: control loop, 3D views, panel, database
 ``soalab export``     every table as CSV with its codebook
 ``soalab analyze``    the paper's analyses RQ1-RQ6 of an export: report, figures, tables
+``soalab replay``     recorded trials again in the 3D view (one, or a pair side by side)
 ``soalab simulate``   one scripted trial on the MuJoCo twin, summarized
 ``soalab plan``       the study plan a participant with a given seed gets
 ``soalab devices``    input devices on this computer: axes, buttons, live values (Linux)
@@ -373,6 +374,41 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
     return 0
 
 
+def load_replay(args: argparse.Namespace) -> list[Any]:
+    """The trials ``soalab replay`` was asked for, read from the export or the database."""
+    from backend.replay.recording import (  # noqa: PLC0415
+        load_from_database,
+        load_from_export,
+    )
+
+    if (args.export is None) == (args.data_dir is None):
+        raise ValueError("give either --export DIR (or ZIP) or --data-dir D")
+    if len(args.trial) > 2:
+        raise ValueError(f"at most two trials side by side, got {len(args.trial)}")
+    if args.export is not None:
+        return [load_from_export(args.export, n) for n in args.trial]
+    url = _settings(data_dir=args.data_dir).resolved_database_url
+    return [load_from_database(url, n) for n in args.trial]
+
+
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from backend.replay.view import ReplayView  # noqa: PLC0415
+
+    recordings = load_replay(args)
+    view = ReplayView(recordings, host=args.host, port=args.port)
+    try:
+        for rec in recordings:
+            print(f"{rec.label()}: {len(rec)} samples, {rec.duration_s:.2f} s", flush=True)
+        print(f"SoA Lab: replay on {view.url} (Ctrl-C to stop)", flush=True)
+        if args.play:
+            view.play()
+        signal.signal(signal.SIGTERM, lambda signum, frame: view.stop())
+        view.wait()
+    finally:
+        view.stop()
+    return 0
+
+
 def _cmd_bench_analyze(args: argparse.Namespace) -> int:
     from backend.analysis.bench import bench_analyze  # noqa: PLC0415
 
@@ -521,6 +557,25 @@ def build_parser() -> argparse.ArgumentParser:
     )
     analyze.add_argument("--json", action="store_true", help="last stdout line: results.json")
     analyze.set_defaults(func=_cmd_analyze)
+
+    replay = sub.add_parser(
+        "replay", help="recorded trials again in the 3D view, from the database or an export"
+    )
+    replay.add_argument(
+        "--export", type=Path, default=None, help="export folder or zip (CSV or Parquet)"
+    )
+    replay.add_argument("--data-dir", type=Path, default=None, help="the study database's folder")
+    replay.add_argument(
+        "--trial",
+        type=_positive(int),
+        action="append",
+        required=True,
+        help="trial id; twice for two trials side by side (a perception pair)",
+    )
+    replay.add_argument("--host", default="127.0.0.1", help="listen address (default 127.0.0.1)")
+    replay.add_argument("--port", type=int, default=8082, help="page port (default 8082)")
+    replay.add_argument("--play", action="store_true", help="start playing at once")
+    replay.set_defaults(func=_cmd_replay)
 
     sim = sub.add_parser("simulate", help="one scripted trial on the twin")
     trial_args(sim, alpha_help="fixed alpha in [0, 1]; default: the participant's dial")
