@@ -532,6 +532,8 @@ class ControlLoop:
             alpha_capped=alpha_capped,
             goal_posterior=self._goal_posterior,
             goal_inferred=goal_index,
+            p_object=state.p_object,
+            quat_object=state.quat_object,
         )
         self.recorder.append(sample)
         self.latest = sample

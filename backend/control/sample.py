@@ -68,3 +68,7 @@ class Sample:  # not frozen: a frozen init costs 4x, at 500 Hz
     goal_posterior: tuple[float, ...] = ()
     #: Index of the goal the robot assisted toward (None: off, or no goal confident enough).
     goal_inferred: int | None = None
+    #: The task object's centre (m, (3,)) and orientation (w, x, y, z), when the driver
+    #: knows them (the twin; None on the real arm).
+    p_object: FloatArray | None = None
+    quat_object: FloatArray | None = None

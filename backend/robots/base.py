@@ -54,6 +54,10 @@ class RobotState:  # not frozen: a frozen init costs 4x, at 500 Hz
     grasp_phase: GraspPhase
     grasp_succeeded: bool | None
     grasp_first_close: bool | None = None
+    #: The task object's centre (m, (3,)) and orientation (w, x, y, z, (4,)): the twin
+    #: knows them, a real arm does not (None).
+    p_object: FloatArray | None = None
+    quat_object: FloatArray | None = None
 
 
 class Robot(ABC):

@@ -60,6 +60,8 @@ class TwinRobot(Robot):
             twin.grasp_phase,
             twin.grasp_succeeded,
             twin.grasp_first_close,
+            twin.object_position(),
+            twin.object_quaternion(),
         )
 
     def _command_velocity(self, v_ee_base: FloatArray, dt: float) -> FloatArray:

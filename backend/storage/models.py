@@ -758,6 +758,39 @@ class SampleRow(Base):
         ),
     )
 
+    # Appended by migration 0007: the task object's pose, for the replay (NULL when the
+    # driver does not know it, as on the real arm, and in samples recorded before).
+    object_x: Mapped[float | None] = _fn(
+        info=_doc(
+            doc=(
+                "the task object's centre, base frame, x; empty when the robot driver does "
+                "not know it (the real arm) or in samples recorded before migration 0007"
+            ),
+            unit="m",
+        )
+    )
+    object_y: Mapped[float | None] = _fn(
+        info=_doc(doc="the task object's centre, base frame, y; empty as object_x", unit="m")
+    )
+    object_z: Mapped[float | None] = _fn(
+        info=_doc(doc="the task object's centre, base frame, z; empty as object_x", unit="m")
+    )
+    object_quat_w: Mapped[float | None] = _fn(
+        info=_doc(
+            doc="the task object's orientation quaternion (w, x, y, z), w; empty as object_x",
+            unit="1",
+        )
+    )
+    object_quat_x: Mapped[float | None] = _fn(
+        info=_doc(doc="the task object's orientation quaternion, x; empty as object_x", unit="1")
+    )
+    object_quat_y: Mapped[float | None] = _fn(
+        info=_doc(doc="the task object's orientation quaternion, y; empty as object_x", unit="1")
+    )
+    object_quat_z: Mapped[float | None] = _fn(
+        info=_doc(doc="the task object's orientation quaternion, z; empty as object_x", unit="1")
+    )
+
 
 class Event(Base):
     """Something that happened at one instant: a button, an alpha change, an e-stop ...

@@ -42,7 +42,18 @@ _VEC = slice(SAMPLE_COLUMNS.index("a_user_x"), SAMPLE_COLUMNS.index("v_sent_z") 
 _BODY = slice(SAMPLE_COLUMNS.index("p_tcp_x"), SAMPLE_COLUMNS.index("gripper_opening") + 1)
 #: The measured TCP velocity (3 floats), appended by migration 0005.
 _MEASURED = slice(SAMPLE_COLUMNS.index("v_measured_x"), SAMPLE_COLUMNS.index("v_measured_z") + 1)
-#: The assistance's columns, appended by migration 0006: the last ones.
+#: The object's pose (7 floats), appended by migration 0007: the last columns.
+_OBJECT_COLUMNS = (
+    "object_x",
+    "object_y",
+    "object_z",
+    "object_quat_w",
+    "object_quat_x",
+    "object_quat_y",
+    "object_quat_z",
+)
+_NO_OBJECT = (None,) * len(_OBJECT_COLUMNS)
+#: The assistance's columns, appended by migration 0006 (before the object's).
 _ASSIST_FIRST = SAMPLE_COLUMNS.index("alpha_used")
 assert _MEASURED.stop == _ASSIST_FIRST
 assert SAMPLE_COLUMNS[_ASSIST_FIRST:] == (
@@ -52,6 +63,7 @@ assert SAMPLE_COLUMNS[_ASSIST_FIRST:] == (
     "goal_posterior_2",
     "goal_posterior_3",
     "goal_inferred",
+    *_OBJECT_COLUMNS,
 )
 #: Goal inference's posterior columns (one per candidate, NULL beyond the trial's count).
 _N_GOALS = 3
@@ -80,6 +92,12 @@ def sample_row(trial_id: int, s: Sample) -> tuple[Any, ...]:
             f"sample {s.tick} has a posterior over {len(posterior)} goals; at most {_N_GOALS}"
         )
     goal_inferred = None if s.goal_inferred is None else int(s.goal_inferred) + 1
+    if s.p_object is None or s.quat_object is None:
+        object_pose: tuple[Any, ...] = _NO_OBJECT
+        object_sum = 0.0
+    else:
+        object_pose = (*s.p_object.tolist(), *s.quat_object.tolist())
+        object_sum = sum(object_pose)
     row = (
         trial_id,
         int(s.tick),
@@ -113,6 +131,7 @@ def sample_row(trial_id: int, s: Sample) -> tuple[Any, ...]:
         *posterior,
         *(None,) * (_N_GOALS - len(posterior)),
         goal_inferred,
+        *object_pose,
     )
     if len(row) != _N_COLUMNS:
         raise ValueError(
@@ -132,6 +151,7 @@ def sample_row(trial_id: int, s: Sample) -> tuple[Any, ...]:
         + sum(row[_VEC])
         + sum(row[_BODY])
         + sum(row[_MEASURED])
+        + object_sum
     ):
         return row
     return tuple(

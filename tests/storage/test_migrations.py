@@ -24,8 +24,8 @@ from backend.storage.models import Base
 HEAD = ScriptDirectory.from_config(alembic_config()).get_current_head()
 
 
-def test_there_is_one_head_and_it_is_the_assistance_options_revision():
-    assert HEAD == "0006"
+def test_there_is_one_head_and_it_is_the_object_pose_revision():
+    assert HEAD == "0007"
 
 
 def test_upgrade_from_empty_to_head_gives_the_models_schema(db_url):
@@ -363,5 +363,53 @@ def test_upgrade_from_0005_gives_old_trials_the_papers_assistance_and_downgrades
         with engine.connect() as conn:
             assert conn.execute(text("SELECT count(*) FROM samples")).scalar_one() == 3
             assert conn.execute(text("SELECT count(*) FROM trials")).scalar_one() == 1
+    finally:
+        engine.dispose()
+
+
+def test_upgrade_from_0006_appends_the_object_pose_as_null_and_downgrades(db_url):
+    """0007 appends the object pose to samples: NULL in older samples, rows kept going back."""
+    upgrade(db_url, "0006")
+    engine = make_engine(db_url)
+    try:
+        with engine.begin() as conn:
+            conn.execute(
+                text(
+                    "INSERT INTO trials (id, task, goal, alpha_mode, alpha_initial, "
+                    "control_rate_hz, robot, settings, started_at, status) VALUES "
+                    "(1, 'cylinder', 'near', 'dial', 0.5, 500, 'twin', '{}', "
+                    "'2026-01-01 00:00:00', 'ok')"
+                )
+            )
+            for tick in range(3):
+                conn.execute(
+                    text(
+                        "INSERT INTO samples (trial_id, tick, q1, grasp_button, "
+                        "grasp_phase, stale_input, speed_limited, workspace_limited, "
+                        "goal_limited, estop) VALUES (1, :tick, 0.25, false, 'idle', false, "
+                        "false, false, false, false)"
+                    ),
+                    {"tick": tick},
+                )
+        upgrade(engine, "0007")
+        pose = [
+            "object_x",
+            "object_y",
+            "object_z",
+            "object_quat_w",
+            "object_quat_x",
+            "object_quat_y",
+            "object_quat_z",
+        ]
+        columns = [c["name"] for c in inspect(engine).get_columns("samples")]
+        assert columns[-7:] == pose
+        with engine.connect() as conn:
+            rows = conn.execute(text(f"SELECT q1, {', '.join(pose)} FROM samples")).all()
+        assert [tuple(r) for r in rows] == [(0.25, *([None] * 7))] * 3
+        downgrade(engine, "0006")
+        columns = [c["name"] for c in inspect(engine).get_columns("samples")]
+        assert not set(pose) & set(columns)
+        with engine.connect() as conn:
+            assert conn.execute(text("SELECT count(*) FROM samples")).scalar_one() == 3
     finally:
         engine.dispose()
