@@ -172,6 +172,21 @@ def _recorded_trial_columns(m: int, seed: int) -> dict[str, np.ndarray]:
     return cols
 
 
+def _complete(cols: dict[str, np.ndarray], m: int) -> None:
+    """Fill the columns the generators leave out, as a trial without them records them.
+
+    The assistance's (migration 0006: the requested alpha ran, no cap, no goal
+    inference) and the object's pose (migration 0007: not known, NULL).
+    """
+    cols.setdefault("alpha_used", np.asarray(cols["alpha"], dtype=float))
+    cols.setdefault("alpha_capped", np.zeros(m, dtype=bool))
+    for name in ("goal_posterior_1", "goal_posterior_2", "goal_posterior_3"):
+        cols.setdefault(name, np.full(m, np.nan))
+    cols.setdefault("goal_inferred", np.full(m, None, dtype=object))
+    for name in SAMPLE_COLUMNS[SAMPLE_COLUMNS.index("object_x") :]:
+        cols.setdefault(name, np.full(m, np.nan))
+
+
 #: Distinct generated trials in a ``recorded`` sample database (then copied): more ticks
 #: than a Parquet row group (65 536) apart, so no codec sees a trial repeated.
 _RECORDED_BASE_TRIALS = 8
@@ -220,6 +235,7 @@ def make_sample_db(
             else:
                 cols = _base_trial_columns(m_b, seed)
             cols["trial_id"] = np.full(m_b, b + 1, dtype=np.int64)
+            _complete(cols, m_b)
             lists = []
             for name in SAMPLE_COLUMNS:
                 a = np.asarray(cols[name])
