@@ -9,8 +9,10 @@ says it was, and its TCP comes out where the recorded TCP was.
 The gripper: samples record the opening between the finger pads (m), not the
 linkage's joints. :func:`gripper_table` closes the twin's gripper once, in free
 air, and keeps each joint's angle against the opening; a sample's linkage is
-interpolated from that table. The object: samples do not record its pose, so
-it is drawn where the trial placed it (:attr:`RecordedPose.object_note` says so).
+interpolated from that table. The object: at its recorded pose (samples record
+it since migration 0007, on the twin); in samples without it (recorded before,
+or on the real arm, which does not know it) it is drawn where the trial placed
+it, and :attr:`RecordedPose.object_note` says so.
 """
 
 from __future__ import annotations
@@ -36,9 +38,13 @@ _SETTLE_STEPS = 150
 #: Half thickness of a finger pad's collision box (m), as the twin measures the opening.
 PAD_HALF_THICKNESS_M = 0.004
 
-OBJECT_NOTE = (
-    "The object's pose is not recorded in the samples: it is drawn where the trial "
-    "placed it, also when the robot lifted it."
+OBJECT_RECORDED = "The object at its recorded pose."
+OBJECT_NOT_RECORDED = (
+    "**The object's pose is not in these samples** (recorded before it was, or on the "
+    "real arm): it is drawn where the trial placed it, also when the robot lifted it."
+)
+OBJECT_PARTLY_RECORDED = (
+    "The object at its recorded pose; where a sample lacks it, where the trial placed it."
 )
 
 
@@ -132,7 +138,15 @@ class RecordedPose:
         if t.tee:
             tee = int(m.body_mocapid[m.body(scene.TEE_BODY).id])
             d.mocap_pos[tee] = (x, y, 0.0)
-        self.object_note = OBJECT_NOTE
+        self._placement = d.qpos[obj_adr : obj_adr + 7].copy()
+        recorded = recording.object_recorded
+        self._object_recorded = recorded
+        if recorded.all():
+            self.object_note = OBJECT_RECORDED
+        elif recorded.any():
+            self.object_note = OBJECT_PARTLY_RECORDED
+        else:
+            self.object_note = OBJECT_NOT_RECORDED
         self.index = -1
         self.show(0)
 
@@ -144,6 +158,13 @@ class RecordedPose:
         d = self.data
         d.qpos[:7] = rec.q[index]
         d.qpos[self._gripper_adr] = self._table.angles(float(rec.gripper_opening[index]))
+        a = self._object_adr
+        if self._object_recorded[index]:
+            quat = rec.quat_object[index]
+            d.qpos[a : a + 3] = rec.p_object[index]
+            d.qpos[a + 3 : a + 7] = quat / np.linalg.norm(quat)
+        else:
+            d.qpos[a : a + 7] = self._placement
         d.qvel[:] = 0.0
         mujoco.mj_forward(self.model, d)
         self.index = int(index)

@@ -42,6 +42,13 @@ REQUIRED_SAMPLE_COLUMNS: Final[tuple[str, ...]] = (
     "p_tcp_y",
     "p_tcp_z",
 )
+#: The object's pose (migration 0007; NULL on a real arm and in older samples).
+OBJECT_COLUMNS: Final[tuple[str, ...]] = (
+    "object_x",
+    "object_y",
+    "object_z",
+    *(f"object_quat_{c}" for c in "wxyz"),
+)
 #: Sample columns read when present (NaN, or the fallback named in the code, when absent).
 OPTIONAL_SAMPLE_COLUMNS: Final[tuple[str, ...]] = (
     "theta_d",
@@ -53,6 +60,7 @@ OPTIONAL_SAMPLE_COLUMNS: Final[tuple[str, ...]] = (
     "goal_posterior_1",
     "goal_posterior_2",
     "goal_posterior_3",
+    *OBJECT_COLUMNS,
 )
 #: Trial columns the replay shows (only ``id``, ``task`` and ``goal`` are required).
 TRIAL_COLUMNS: Final[tuple[str, ...]] = (
@@ -87,7 +95,8 @@ class TrialRecording:
     m; ``p_tcp`` (n, 3) m; ``quat_tcp`` (n, 4) (w, x, y, z); ``alpha`` and
     ``alpha_used`` (n,); ``theta_d`` (n,) rad, NaN where undefined; ``a_user``,
     ``a_robot``, ``a_out`` (n, 3) m/s; ``grasp_phase`` (n,) text;
-    ``before_start`` (n,) bool; ``goal_posterior`` (n, 3), NaN where unused.
+    ``before_start`` (n,) bool; ``goal_posterior`` (n, 3), NaN where unused;
+    ``p_object`` (n, 3) m and ``quat_object`` (n, 4), NaN where not recorded.
     ``trial`` is the trial's row (column -> value, None where empty).
     ``source`` says where it was read from.
     """
@@ -110,6 +119,8 @@ class TrialRecording:
     grasp_phase: tuple[str, ...]
     before_start: npt.NDArray[np.bool_]
     goal_posterior: FloatArray
+    p_object: FloatArray
+    quat_object: FloatArray
     #: Columns the source lacked (an older schema or export): shown as a note.
     missing: tuple[str, ...] = field(default=())
 
@@ -140,6 +151,13 @@ class TrialRecording:
     def duration_s(self) -> float:
         """From the first to the last sample (s)."""
         return self.t_end - self.t_start
+
+    @property
+    def object_recorded(self) -> npt.NDArray[np.bool_]:
+        """Per sample: the object's pose was recorded (finite)."""
+        p_ok = np.isfinite(self.p_object).all(axis=1)
+        recorded = p_ok & np.isfinite(self.quat_object).all(axis=1)
+        return np.asarray(recorded, dtype=bool)
 
     def index_at(self, t: float) -> int:
         """The sample shown at loop time ``t``: the last one at or before ``t``.
@@ -279,6 +297,8 @@ def recording_from_columns(
         grasp_phase=phases,
         before_start=before,
         goal_posterior=vec(f"goal_posterior_{k}" for k in (1, 2, 3)),
+        p_object=vec(("object_x", "object_y", "object_z")),
+        quat_object=vec(f"object_quat_{c}" for c in "wxyz"),
         missing=missing,
     )
 

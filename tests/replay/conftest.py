@@ -1,9 +1,9 @@
 """Replay fixtures: real twin trials recorded by the control service into a study database.
 
 Once per test session: a ``--data-dir`` with the SQLite database the service
-writes, two trials run by the scripted participant on the twin (rehearsal, on a
-simulated clock, as fast as the machine allows: the samples are what the
-service's loop and writer record in a live trial),
+writes, two trials run by the scripted participant on the twin (rehearsal, at the
+highest rehearsal speed: the samples are what the service's loop and writer
+record in a live trial),
 and that database exported as CSV and as Parquet.
 """
 
@@ -15,12 +15,12 @@ from pathlib import Path
 
 import pytest
 
-from backend.control.loop import SimulatedClock
+from backend.control.loop import RealTimeClock
 from backend.control.service import ControlService, TrialSpec
 from backend.export import export_store
 from backend.robots.twin import TwinRobot
 from backend.storage.store import DatabaseTrialStore
-from tests.control.test_service import TRIAL_TIMEOUT_S
+from tests.control.test_service import TRIAL_TIMEOUT_S, max_rehearsal_speed
 
 
 @dataclass(frozen=True)
@@ -45,7 +45,7 @@ def recorded_study(tmp_path_factory: pytest.TempPathFactory) -> RecordedStudy:
     service = ControlService(
         TwinRobot(control_rate_hz=500.0),
         store,
-        clock=SimulatedClock(),
+        clock=RealTimeClock(speed=max_rehearsal_speed(), spin_s=0.0),
         rehearsal=True,
     )
     ended: dict[int, str] = {}

@@ -7,6 +7,7 @@ never the replay's own reading of it.
 from __future__ import annotations
 
 import math
+import shutil
 import time
 
 import numpy as np
@@ -227,3 +228,51 @@ def test_the_command_line_refuses_a_bad_trial_id_with_one_line(recorded_study, c
     assert "give either --export" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["replay", "--data-dir", str(recorded_study.data_dir), "--trial", "0"])
+
+
+def test_the_object_is_drawn_at_its_recorded_pose(recorded_study, first):
+    rows = _rows(recorded_study.url, first.trial_id)
+    assert all(r.object_x is not None for r in rows), "the twin records the object's pose"
+    lifted = max(rows, key=lambda r: r.object_z)
+    start = rows[0]
+    assert lifted.object_z > start.object_z + 0.02, "the scripted grasp lifted the object"
+    pose = RecordedPose(first)
+    assert "recorded pose" in pose.object_note
+    pose.show_time(lifted.t)
+    np.testing.assert_allclose(
+        pose.object_position, [lifted.object_x, lifted.object_y, lifted.object_z], atol=1e-12
+    )
+
+
+def test_samples_without_the_object_pose_show_it_where_the_trial_placed_it(
+    recorded_study, tmp_path
+):
+    data = tmp_path / "old"
+    shutil.copytree(recorded_study.data_dir, data)
+    url = f"sqlite:///{data / 'soalab.db'}"
+    engine = make_engine(url)
+    try:
+        with engine.begin() as conn:
+            conn.execute(
+                SampleRow.__table__.update().values(
+                    object_x=None,
+                    object_y=None,
+                    object_z=None,
+                    object_quat_w=None,
+                    object_quat_x=None,
+                    object_quat_y=None,
+                    object_quat_z=None,
+                )
+            )
+    finally:
+        engine.dispose()
+    trial_id = recorded_study.trial_ids[0]
+    rec = load_from_database(url, trial_id)
+    assert not rec.object_recorded.any()
+    pose = RecordedPose(rec)
+    assert "not in these samples" in pose.object_note
+    placed = pose.object_position
+    pose.show(len(rec) - 1)  # after the lift: still where it was placed
+    np.testing.assert_array_equal(pose.object_position, placed)
+    # The arm replays all the same.
+    np.testing.assert_array_equal(pose.joints, rec.q[-1])
