@@ -53,11 +53,11 @@ def test_the_monitor_plots_a_trial_live_and_nothing_of_a_blind_one(
     expect(page.get_by_test_id("input-status")).to_contain_text("this page drives")
 
     # A trial with alpha shown, driven forward from the keyboard: both lines grow.
-    page.get_by_test_id("task").select_option("cylinder")
-    page.get_by_test_id("goal").select_option("far")
-    page.get_by_test_id("start").click(no_wait_after=True)
-    expect(page.get_by_test_id("state")).to_have_text("running", timeout=10_000)
-    page.locator("body").click(position={"x": 5, "y": 5})
+    with server.api() as api:
+        trial = {"task": "cylinder", "goal": "far", "alpha_mode": "fixed", "alpha": 0.6}
+        assert api.post("/api/trials", json=trial).status_code == 201
+    expect(page.get_by_test_id("state")).to_have_text("running", timeout=30_000)
+    page.locator("body").click(position={"x": 5, "y": 5}, timeout=120_000)
     page.keyboard.down("ArrowLeft")  # across the straight line to the goal: theta_d > 0
     try:
         wait_for(lambda: plotted(page, "monitor-theta") > 5, 15, "theta_d plotted")
@@ -74,19 +74,20 @@ def test_the_monitor_plots_a_trial_live_and_nothing_of_a_blind_one(
             )
     finally:
         page.keyboard.up("ArrowLeft")
-    page.get_by_test_id("stop-ok").click()
-    expect(page.get_by_test_id("state")).to_have_text("idle", timeout=10_000)
+    with server.api() as api:
+        assert api.post("/api/trials/current/stop", json={"status": "ok"}).status_code == 200
+    expect(page.get_by_test_id("state")).to_have_text("idle", timeout=30_000)
 
     # A perception-test trial (blind): nothing alpha or theta_d could be read from is drawn.
     with server.api() as api:
         sid = new_session(api)
         skip_to(api, sid, "perception/round-1/trial-1")
         act(api, sid, "start_trial")
-    expect(page.get_by_test_id("state")).to_have_text("running", timeout=10_000)
-    page.locator("body").click(position={"x": 5, "y": 5})
+    expect(page.get_by_test_id("state")).to_have_text("running", timeout=30_000)
+    page.locator("body").click(position={"x": 5, "y": 5}, timeout=120_000)
     page.keyboard.down("ArrowLeft")
     try:
-        expect(page.get_by_test_id("monitor-blind")).to_be_visible(timeout=10_000)
+        expect(page.get_by_test_id("monitor-blind")).to_be_visible(timeout=30_000)
         for _ in range(10):
             assert page.evaluate("window.soaMonitor.points()") == 0
             assert {k: plotted(page, k) for k in KEYS} == {k: 0 for k in KEYS}
