@@ -58,7 +58,7 @@ def test_a_whole_session_runs_on_the_gen3_emulator_with_grasps_judged_by_the_gri
     panel = browser.new_page(viewport={"width": 1500, "height": 1000})
     panel.set_default_timeout(PAGE_TIMEOUT_MS)
     # The 3D view is covered elsewhere; drawing it in software takes the CPU the loop needs.
-    panel.route(re.compile(rf"//[^/]+:{srv.viser_experimenter_port}/"), lambda r: r.abort())
+    panel.route(re.compile(r"/view/experimenter/"), lambda r: r.abort())
     panel.goto(srv.base_url + "/")
     panel.get_by_test_id("enrol-code").fill("G01")
     panel.get_by_test_id("enrol-seed").fill(str(SEED))
