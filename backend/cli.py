@@ -875,13 +875,17 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _summarise_repeated_warnings() -> None:
-    """One line every few seconds for a warning that repeats (``backend.log_summary``)."""
+def _summarise_repeated_warnings(handlers: Sequence[logging.Handler]) -> None:
+    """One line every few seconds for a warning that repeats (``backend.log_summary``).
+
+    Only on ``handlers``, the ones the command line set up itself: a host that
+    configured logging before (a test run, an embedding program) keeps every line.
+    """
     import atexit  # noqa: PLC0415
 
     from backend.log_summary import flush_into, install  # noqa: PLC0415
 
-    for handler in logging.getLogger().handlers:
+    for handler in handlers:
         atexit.register(flush_into, install(handler), handler)
 
 
@@ -889,11 +893,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``soalab`` console script."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    before = list(logging.getLogger().handlers)
     logging.basicConfig(
         level=logging.INFO if args.verbose else logging.WARNING,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
-    _summarise_repeated_warnings()
+    _summarise_repeated_warnings([h for h in logging.getLogger().handlers if h not in before])
     try:
         return int(args.func(args))
     except (SimError, ValueError, RobotError) as exc:

@@ -394,6 +394,12 @@ def test_trials_keep_the_old_columns_first_and_add_the_study_ones(exported):
         "alpha_perceptible_change",
         "path_length_to_grasp_m",
         "grasp_success_first_close",
+        # the assistance options of migration 0006
+        "alpha_cap",
+        "theta_max_rad",
+        "goal_source",
+        "goal_candidates",
+        "goal_threshold",
     }
     rows = {int(r["id"]): r for r in _read(out / "trials.csv")}
     assert list(rows) == sorted(rows) and len(rows) == len(study.trials)

@@ -43,7 +43,8 @@ def test_the_view_process_follows_a_running_control_service() -> None:
         try:
             assert view.publish_every == 8  # 500 Hz / (2 x 30 Hz)
             assert wait_until(lambda: view.channel.frames_written > 20)
-            assert wait_until(lambda: view.stats()["frame_update_ms"]["frames"] >= 1)
+            # frame_update_ms is None while the process is too busy to answer (see stats)
+            assert wait_until(lambda: (view.stats()["frame_update_ms"] or {}).get("frames", 0) >= 1)
             stats = view.stats()
             assert stats["alive"] and stats["responding"] and stats["publishing"]
             assert stats["participant_port"] != stats["experimenter_port"]
@@ -120,7 +121,12 @@ def test_the_in_process_views_follow_a_running_control_loop() -> None:
 def fake_sample(alpha: float) -> SimpleNamespace:
     v = np.array([0.05, 0.0, 0.0])
     return SimpleNamespace(
-        alpha=alpha, p_tcp=np.array([0.64, 0.0, 0.4]), a_user=v, a_robot=-v, a_out=0.0 * v
+        alpha=alpha,
+        p_tcp=np.array([0.64, 0.0, 0.4]),
+        a_user=v,
+        a_robot=-v,
+        a_out=0.0 * v,
+        goal_posterior=(),  # goal inference off, as a Sample has it
     )
 
 
