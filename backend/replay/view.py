@@ -39,9 +39,7 @@ from backend.view.displays import (
     ARROW_SCALE_S,
     EXPERIMENTER_CAMERA,
     GOAL_RGB,
-    OUT_RGB,
-    ROBOT_RGB,
-    USER_RGB,
+    add_command_arrows,
     alpha_percent,
 )
 from backend.view.scene import MujocoScene
@@ -120,22 +118,7 @@ class _Pane:
             f"trial {rec.trial_id}",
             position=(0.40, 0.0, 0.30),
         )
-        self.arrows = {
-            name: s.add_arrows(
-                f"{root}/overlay/{name}",
-                points=np.zeros((1, 2, 3), dtype=np.float32),
-                colors=rgb,
-                shaft_radius=radius,
-                head_radius=2.5 * radius,
-                head_length=0.025,
-                visible=False,
-            )
-            for name, rgb, radius in (
-                ("a_user", USER_RGB, 0.005),
-                ("a_robot", ROBOT_RGB, 0.005),
-                ("a_out", OUT_RGB, 0.007),
-            )
-        }
+        self.arrows = add_command_arrows(s, f"{root}/overlay")
         try:
             goal = tasks.goal_position(rec.task, rec.goal)
             s.add_icosphere(

@@ -74,6 +74,26 @@ PARTICIPANT_CAMERA = CameraView(position=(-0.55, 0.30, 1.25), look_at=(0.70, 0.0
 EXPERIMENTER_CAMERA = CameraView(position=(0.15, -0.80, 0.70), look_at=(0.68, 0.0, 0.22))
 
 
+def add_command_arrows(scene: viser.SceneApi, prefix: str) -> dict[str, viser.ArrowsHandle]:
+    """The ``a_user``, ``a_robot`` and ``a_out`` arrows under ``prefix``, hidden until drawn."""
+    return {
+        name: scene.add_arrows(
+            f"{prefix}/{name}",
+            points=np.zeros((1, 2, 3), dtype=np.float32),
+            colors=rgb,
+            shaft_radius=radius,
+            head_radius=2.5 * radius,
+            head_length=0.025,
+            visible=False,
+        )
+        for name, rgb, radius in (
+            ("a_user", USER_RGB, 0.005),
+            ("a_robot", ROBOT_RGB, 0.005),
+            ("a_out", OUT_RGB, 0.007),  # thicker: it shows where user and robot agree
+        )
+    }
+
+
 def alpha_percent(alpha: float) -> float | None:
     """``alpha`` in [0, 1] as a progress-bar value in [0, 100] (clamped); None when NaN."""
     a = float(alpha)
@@ -369,22 +389,7 @@ class ExperimenterDisplay(Display):
         # turned towards the vector, so that most frames only move and turn it (the
         # cheap pose messages) and its geometry is re-sent only when L changes.
         self._writer = PoseWriter(s, fast=self.scene.fast_poses)
-        self.arrows: dict[str, viser.ArrowsHandle] = {
-            name: s.add_arrows(
-                f"/overlay/{name}",
-                points=np.zeros((1, 2, 3), dtype=np.float32),
-                colors=rgb,
-                shaft_radius=radius,
-                head_radius=2.5 * radius,
-                head_length=0.025,
-                visible=False,
-            )
-            for name, rgb, radius in (
-                ("a_user", USER_RGB, 0.005),
-                ("a_robot", ROBOT_RGB, 0.005),
-                ("a_out", OUT_RGB, 0.007),  # thicker: it shows where user and robot agree
-            )
-        }
+        self.arrows = add_command_arrows(s, "/overlay")
         self.goal_marker = s.add_icosphere(
             "/overlay/p_goal",
             radius=0.008,
