@@ -5,9 +5,15 @@ from __future__ import annotations
 from collections.abc import Iterator
 
 import pytest
+from hypothesis import settings
 
 from backend.robots.twin import TwinRobot
 from tests._postgres import stop_embedded_postgres
+
+# Property tests check behaviour, not speed: hypothesis's per-example deadline (200 ms)
+# is a timing check, and on a loaded 2-core machine it fails examples that are correct.
+settings.register_profile("soalab", deadline=None)
+settings.load_profile("soalab")
 
 
 @pytest.fixture(scope="session")
