@@ -46,7 +46,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import httpx
 import numpy as np
 
-from backend.bench_server import CHROMIUM_ARGS, chromium_path, free_port
+from backend.bench_server import CHROMIUM_ARGS, chromium_path, free_ports
 from backend.control.latency import StepProbe, StepStamps, latency_figures
 
 if TYPE_CHECKING:
@@ -451,11 +451,12 @@ def _measure(
     say = progress or (lambda _msg: None)
     root = Path(tempfile.mkdtemp(prefix="soalab-bench-latency-"))
     stack.callback(shutil.rmtree, root, ignore_errors=True)
+    port, viser_port, viser_experimenter_port = free_ports(3)
     settings = Settings(
         data_dir=root / "data",
-        port=free_port(),
-        viser_port=free_port(),
-        viser_experimenter_port=free_port(),
+        port=port,
+        viser_port=viser_port,
+        viser_experimenter_port=viser_experimenter_port,
         robot=robot,
         input="page",  # server input: the synthetic stick below feeds the same hub
     )

@@ -11,6 +11,7 @@ whether every tick of the trial was stored.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import socket
@@ -56,11 +57,17 @@ setInterval(() => {
 """
 
 
-def free_port() -> int:
-    """A TCP port nobody listens on right now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+def free_ports(n: int) -> list[int]:
+    """``n`` distinct TCP ports nobody listens on right now.
+
+    All ``n`` sockets stay bound until every port is known: asking one at a time lets the
+    kernel hand the same port out twice, and the service refuses equal ports.
+    """
+    with contextlib.ExitStack() as stack:
+        socks = [stack.enter_context(socket.socket()) for _ in range(n)]
+        for s in socks:
+            s.bind(("127.0.0.1", 0))
+        return [int(s.getsockname()[1]) for s in socks]
 
 
 def chromium_path() -> str | None:
@@ -114,7 +121,7 @@ def start_server(
     data_dir: Path, log_path: Path, *, timeout_s: float = 90.0, env: dict[str, str] | None = None
 ) -> ServerProcess:
     """Start ``soalab serve`` on free ports and wait until its health check answers."""
-    port, viser_port, viser_exp_port = free_port(), free_port(), free_port()
+    port, viser_port, viser_exp_port = free_ports(3)
     full_env = {
         **os.environ,
         "SOALAB_VISER_PORT": str(viser_port),

@@ -2,31 +2,25 @@
 
 from __future__ import annotations
 
-import socket
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
 
+from backend.bench_server import free_ports
 from backend.config import Settings
 from backend.main import create_app
 
 
-def free_port() -> int:
-    """A TCP port nobody listens on right now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def make_settings(data_dir: Path, **overrides: object) -> Settings:
     """Settings for a test service on free ports, data in ``data_dir``."""
+    port, viser_port, viser_experimenter_port = free_ports(3)
     values: dict[str, object] = {
         "data_dir": data_dir,
-        "port": free_port(),
-        "viser_port": free_port(),
-        "viser_experimenter_port": free_port(),
+        "port": port,
+        "viser_port": viser_port,
+        "viser_experimenter_port": viser_experimenter_port,
     }
     values.update(overrides)
     return Settings(**values)  # type: ignore[arg-type]

@@ -61,14 +61,39 @@ def test_alpha_used_is_the_requested_when_the_requested_keeps_within_theta_max(
     assert agency_cap_alpha(a_user, a_robot, alpha, theta_max) == (alpha, False)
 
 
-@given(vec, vec, alphas, theta_maxes)
-def test_when_the_cap_binds_theta_d_is_exactly_theta_max(a_user, a_robot, alpha, theta_max):
-    """The cap is the largest alpha: binding puts the command on the cone's edge, not inside."""
-    assume(nonzero(a_user) and nonzero(a_robot))
+def unit_perpendicular(u: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """A unit vector perpendicular to unit ``u``: ``w`` with its ``u`` part removed, or a fallback."""
+    for candidate in (w, np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])):
+        p = candidate - float(np.dot(candidate, u)) * u
+        if np.linalg.norm(p) > 1e-3:
+            return p / np.linalg.norm(p)
+    raise AssertionError("unreachable: two axes cannot both be parallel to u")
+
+
+@given(
+    vec.filter(lambda v: nonzero(v, 1e-3)),
+    vec,
+    st.floats(1e-3, 10.0),
+    theta_maxes.filter(lambda t: t < math.pi - 2e-3),
+    st.floats(0.0, 1.0),
+    st.floats(1e-3, 1.0),
+)
+def test_when_the_cap_binds_theta_d_is_exactly_theta_max(
+    a_user, across, robot_speed, theta_max, where_phi, where_alpha
+):
+    """The cap is the largest alpha: binding puts the command on the cone's edge, not inside.
+
+    Built so that the cap binds (rather than filtered for it): a_robot at an angle phi in
+    (theta_max, pi) from a_user, and a requested alpha above the cap.
+    """
+    u = a_user / np.linalg.norm(a_user)
+    phi = theta_max + 1e-3 + where_phi * (math.pi - 2e-3 - theta_max - 1e-3)
+    a_robot = robot_speed * (math.cos(phi) * u + math.sin(phi) * unit_perpendicular(u, across))
+    alpha_cap, bound_at_one = agency_cap_alpha(a_user, a_robot, 1.0, theta_max)
+    assert bound_at_one  # phi > theta_max: alpha = 1 would execute a_robot, beyond the cone
+    alpha = alpha_cap + where_alpha * (1.0 - alpha_cap)
     alpha_used, bound = agency_cap_alpha(a_user, a_robot, alpha, theta_max)
-    assume(bound)
-    phi = angle_between(a_user, a_robot)
-    assume(phi < math.pi - 1e-6)  # exactly opposite: the blend vanishes at the cap
+    assert bound and alpha_used == pytest.approx(alpha_cap, abs=1e-12)
     theta_d = disagreement_angle(arbitrate(a_user, a_robot, alpha_used), a_user)
     assert theta_d == pytest.approx(theta_max, abs=1e-6)
 
