@@ -86,13 +86,21 @@ def test_a_whole_session_runs_on_the_gen3_emulator_with_grasps_judged_by_the_gri
     answered: Counter[str] = Counter()
     verdicts: list[bool] = []
     trials_started = 0
-    deadline = time.monotonic() + SESSION_TIMEOUT_S
+    started = time.monotonic()
+    deadline = started + SESSION_TIMEOUT_S
+    last_seen: tuple[str, str] | None = None
     while True:
-        assert time.monotonic() < deadline, f"session stuck at {view()['stage']}:\n{view()}"
         v = view()
+        assert time.monotonic() < deadline, (
+            f"session stuck at {v['stage']} (tablet: {tablet.evaluate('window.soaTablet.state()')}"
+            f"):\n{v}\nserver log:\n{srv.log()[-4000:]}"
+        )
         if v["status"] == "completed":
             break
         stage, step = v["stage"], v["step"]
+        if (stage, step["id"]) != last_seen:  # progress, shown with a failure's output
+            last_seen = (stage, step["id"])
+            print(f"{time.monotonic() - started:7.1f} s  {step['id']}  {stage}", flush=True)
         if stage == "ready" and step["kind"] == "instruction":
             click("act-continue")
         elif stage == "ready":
