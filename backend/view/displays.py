@@ -173,6 +173,9 @@ class Display:
                 scene.write_poses(bodies)
             if extras:
                 self._send(frame)
+        # Send the batch now: viser otherwise holds messages for up to one 1/60 s window,
+        # which the participant would see as that much more latency on every frame.
+        self.server.flush()
         return True
 
     def _build(self) -> None:

@@ -49,3 +49,17 @@ def browser(playwright: Playwright, chromium_executable: str) -> Iterator[Browse
     b = playwright.chromium.launch(executable_path=chromium_executable, args=CHROMIUM_ARGS)
     yield b
     b.close()
+
+
+@pytest.fixture(autouse=True)
+def _close_pages_after_each_test(request: pytest.FixtureRequest) -> Iterator[None]:
+    """Close every page a browser test opened, passed or failed.
+
+    A page left open (a 3D view drawn in software, a display) keeps taking a core for the
+    rest of the module's tests: one failure would slow, and then fail, the tests after it.
+    """
+    yield
+    if "browser" in request.fixturenames:
+        browser: Browser = request.getfixturevalue("browser")
+        for context in list(browser.contexts):
+            context.close()

@@ -24,12 +24,15 @@ import httpx
 import pytest
 from playwright.sync_api import Browser
 
+from backend.robots.gen3 import Gen3Config
 from backend.study.plan import draw_plan
 from tests.e2e.conftest import Server, start_server
 from tests.e2e.test_session import SEED, _answer_tablet, _csv
 
-#: Real time: 31 trials of 10-25 s each, on a loaded machine.
-SESSION_TIMEOUT_S = 2400.0
+#: Real time: 31 trials of 10-25 s each (7 min in all on an idle machine), on a loaded one.
+SESSION_TIMEOUT_S = 1800.0
+#: No step takes this long even on a loaded machine (a trial is at most 25 s): stuck.
+STEP_STALL_S = 240.0
 #: Each page action's limit: on a loaded machine a page may wait long for the CPU.
 PAGE_TIMEOUT_MS = 120_000
 
@@ -89,18 +92,22 @@ def test_a_whole_session_runs_on_the_gen3_emulator_with_grasps_judged_by_the_gri
     started = time.monotonic()
     deadline = started + SESSION_TIMEOUT_S
     last_seen: tuple[str, str] | None = None
+    seen_at = started
     while True:
         v = view()
-        assert time.monotonic() < deadline, (
-            f"session stuck at {v['stage']} (tablet: {tablet.evaluate('window.soaTablet.state()')}"
-            f"):\n{v}\nserver log:\n{srv.log()[-4000:]}"
+        now = time.monotonic()
+        assert now < deadline and now - seen_at < STEP_STALL_S, (
+            f"session stuck at {v['stage']} for {now - seen_at:.0f} s (tablet: "
+            f"{tablet.evaluate('window.soaTablet.state()')}, screen "
+            f"{tablet.evaluate('window.soaTablet.screenKey()')}):\n{v}\n"
+            f"server log:\n{srv.log()[-4000:]}"
         )
         if v["status"] == "completed":
             break
         stage, step = v["stage"], v["step"]
         if (stage, step["id"]) != last_seen:  # progress, shown with a failure's output
-            last_seen = (stage, step["id"])
-            print(f"{time.monotonic() - started:7.1f} s  {step['id']}  {stage}", flush=True)
+            last_seen, seen_at = (stage, step["id"]), now
+            print(f"{now - started:7.1f} s  {step['id']}  {stage}", flush=True)
         if stage == "ready" and step["kind"] == "instruction":
             click("act-continue")
         elif stage == "ready":
@@ -153,5 +160,10 @@ def test_a_whole_session_runs_on_the_gen3_emulator_with_grasps_judged_by_the_gri
     finally:
         db.close()
     assert len(openings) == 31
+    # Stopped on the object: short of the driver's "closed on nothing" position (an empty
+    # close in the twin ends at 99.6 % of the stroke) and closed from fully open. A fingertip
+    # pinch of the golf ball can stop a few millimetres from closed and still hold it.
+    cfg = Gen3Config()
+    closed_empty_m = cfg.gripper_stroke_m * (1.0 - cfg.closed_empty_percent / 100.0)
     held = [o for success, o in openings if success]
-    assert held and all(0.01 < o < 0.08 for o in held), openings  # stopped on the object
+    assert held and all(closed_empty_m < o < 0.08 for o in held), openings
