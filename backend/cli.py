@@ -375,6 +375,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         port=settings.port,
         # The input socket checks its own, smaller cap; the 3D views' relay checks theirs.
         ws_max_size=max(settings.ws_max_message_bytes, VIEW_MAX_MESSAGE_BYTES),
+        ws_per_message_deflate=False,
         log_level="info" if args.verbose else "warning",
         timeout_graceful_shutdown=5,
     )

@@ -30,6 +30,12 @@ Navigator.prototype.getGamepads = function () { return [window.__pad, null, null
 """
 
 
+#: How long the participant display's page may take to show its first content.
+DISPLAY_LOAD_MS = 120_000
+#: How long the export of the module's trials may take to download.
+EXPORT_MS = 120_000
+
+
 def tcp(server: Server) -> list[float]:
     with server.api() as api:
         return api.get("/api/state").json()["p_tcp"]
@@ -75,7 +81,9 @@ def test_a_whole_trial_from_the_panel(browser: Browser, server: Server, tmp_path
     display_context = browser.new_context(viewport={"width": 640, "height": 480})
     participant = display_context.new_page()
     participant.goto(link)
-    expect(participant.get_by_test_id("alpha-percent")).to_be_visible(timeout=30_000)
+    # A display page takes its scene's meshes in before its first drawing: measured 6 s on
+    # an idle machine, 21-57 s with the cores busy (software WebGL, the loop, the panel).
+    expect(participant.get_by_test_id("alpha-percent")).to_be_visible(timeout=DISPLAY_LOAD_MS)
     page.bring_to_front()
     assert page.evaluate("document.visibilityState") == "visible"
 
@@ -126,7 +134,9 @@ def test_a_whole_trial_from_the_panel(browser: Browser, server: Server, tmp_path
         "yes", timeout=10_000
     )
 
-    with page.expect_download() as info:
+    # The export writes every sample of the trial (a minute at 500 Hz is 30,000 rows, 26 MB
+    # of CSV): 7 s of CPU, 23 s of wall clock with the cores busy.
+    with page.expect_download(timeout=EXPORT_MS) as info:
         page.get_by_test_id("export").click()
     archive = tmp_path / "export.zip"
     info.value.save_as(archive)
@@ -146,7 +156,6 @@ def test_a_whole_trial_from_the_panel(browser: Browser, server: Server, tmp_path
     assert {"trial_start", "alpha_change", "button", "grasp_result", "trial_end"} <= kinds
     assert {row["file"] for row in codebook} >= {"trials.csv", "samples.csv", "events.csv"}
     assert not errors, errors
-    participant.screenshot(path=str(tmp_path / "participant.png"))
     display_context.close()
     context.close()
 
