@@ -13,6 +13,7 @@
 ``soalab bench sim``  a scripted trial as fast as possible (real-time factor)
 ``soalab bench limits`` the safety envelope against an adversarial input source
 ``soalab bench latency`` stick steps end to end, stage by stage, to the display's page
+``soalab bench cohort-tick`` one simulated participant as a cohort worker runs it (per CPU s)
 
 Human-readable figures go to stdout; with ``--json`` the last line of stdout
 is one JSON object with the same figures. Errors are one line on stderr and
@@ -569,6 +570,16 @@ def _cmd_bench_writer(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench_cohort_tick(args: argparse.Namespace) -> int:
+    from backend.simulation.bench import bench_cohort_tick  # noqa: PLC0415
+
+    what = "all its trials" if args.trials is None else f"its first {args.trials} trial(s)"
+    print(f"one simulated participant, {what}, in this process ...", flush=True)
+    figures = bench_cohort_tick(trials=args.trials, seed=args.seed)
+    _emit(figures, "bench cohort-tick", args.json)
+    return 0
+
+
 def _cmd_bench_serve(args: argparse.Namespace) -> int:
     from backend.bench_server import bench_serve  # noqa: PLC0415
 
@@ -842,6 +853,16 @@ def build_parser() -> argparse.ArgumentParser:
     bwr.add_argument("--url", default=None, help="database URL (default: a temp SQLite file)")
     bwr.add_argument("--json", action="store_true", help="last stdout line: one JSON object")
     bwr.set_defaults(func=_cmd_bench_writer)
+    bct = bench.add_parser(
+        "cohort-tick",
+        help="one simulated participant as a cohort worker runs it: simulated s per CPU s",
+    )
+    bct.add_argument(
+        "--trials", type=_positive(int), default=None, help="stop after N trials (default: all)"
+    )
+    bct.add_argument("--seed", type=int, default=0, help="the cohort's seed")
+    bct.add_argument("--json", action="store_true", help="last stdout line: one JSON object")
+    bct.set_defaults(func=_cmd_bench_cohort_tick)
     bsrv = bench.add_parser(
         "serve", help="the running service with the panel and display open in Chromium"
     )
