@@ -759,8 +759,10 @@ class ControlService:
             return None
 
     def _on_tick(self, s: Sample) -> None:
-        if self._trial is not None:  # the loop recorded ``s`` into the trial's recorder
-            self._trial.samples += 1
+        trials = self._trials
+        trial = trials.running
+        if trial is not None:  # the loop recorded ``s`` into the trial's recorder
+            trial.samples += 1
         for listener in self._tick_listeners:  # a snapshot: the list is replaced, not mutated
             try:
                 listener(s)
@@ -793,9 +795,9 @@ class ControlService:
                     "p_tcp": np.round(s.p_tcp, 4).tolist(),
                 },
             )
-        trial = self._trial
+        trial = trials.running  # again: a fault or a listener may have ended it
         if trial is None:
-            armed = self._armed
+            armed = trials.armed
             prev = self._prev
             if armed is not None and prev is not None and s.alpha != prev.alpha:
                 armed.note_alpha_change(s.t, prev.alpha, s.alpha)

@@ -42,6 +42,10 @@ CODE_PREFIX: Final = "SIM"
 #: How long a worker waits for SQLite's write lock (ms): K workers share one file, and on
 #: a loaded machine the other's commit can hold it longer than the service's default.
 WORKER_BUSY_TIMEOUT_MS: Final = 120_000
+#: How often a worker's sample writer commits (wall s): the writer's longest interval that
+#: keeps the study's 100 ms bound; a simulated trial's 20 ms of wall hold ten times as many
+#: ticks as the service's, so fewer, larger transactions cost less per sample.
+WORKER_COMMIT_INTERVAL_S: Final = 0.05
 #: How often the progress bar is redrawn (wall s).
 PROGRESS_INTERVAL_S: Final = 0.5
 #: How often a progress line is written when stderr is not a terminal (a log, wall s).
@@ -183,7 +187,7 @@ def _worker(
     # Not ``DatabaseTrialStore.open``: that marks every running trial interrupted, the other
     # workers' too. The main process migrated the database and recovered it before we started.
     engine = make_engine(url, busy_timeout_ms=WORKER_BUSY_TIMEOUT_MS)
-    store = DatabaseTrialStore(engine, SampleWriter(engine, interval_s=0.02))
+    store = DatabaseTrialStore(engine, SampleWriter(engine, interval_s=WORKER_COMMIT_INTERVAL_S))
     robot = TwinRobot(control_rate_hz=control_rate_hz)
     config = LoopConfig(rate_hz=robot.control_rate_hz)
     sticks = TrialSticks(config.v_max)

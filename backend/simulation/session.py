@@ -166,7 +166,7 @@ class SessionDriver:
             if step is None:
                 return True
             if state.paused:
-                self.study.act(sid, "resume")
+                self.study.apply(sid, "resume")
             elif state.stage == "awaiting_tablet":
                 self._answer_screen(sid, token, participant)
             elif state.stage == "ready" and step.kind == "trial":
@@ -175,16 +175,16 @@ class SessionDriver:
                     return False
                 on_trial(done)
             elif state.stage == "review":
-                self.study.act(sid, "confirm", success=bool(state.proposed_success))
+                self.study.apply(sid, "confirm", success=bool(state.proposed_success))
             elif state.stage == "interrupted":
-                self.study.act(sid, "rerun", reason=RERUN_REASON)
+                self.study.apply(sid, "rerun", reason=RERUN_REASON)
             elif state.stage == "running":
                 # A trial of this session runs (or ran) elsewhere: it is not ours to wait for.
                 raise SessionStuckError(
                     f"session {sid} has trial {state.trial_id} running on another service"
                 )
             else:  # an instruction, or a confirmed training trial: go on
-                self.study.act(sid, "continue")
+                self.study.apply(sid, "continue")
 
     def _run_trial(
         self,
@@ -197,13 +197,15 @@ class SessionDriver:
         self.sticks.next = _NextTrial(participant, step_id, attempt)
         self._ended.clear()
         self._ended_trial = None
-        view = self.study.act(sid, "start_trial")
-        trial_id = view["trial_id"]
+        self.study.apply(sid, "start_trial")
+        row = self.study.store.session(sid)
+        assert row is not None and row.state.trial_id is not None, sid
+        trial_id = row.state.trial_id
         deadline = time.monotonic() + TRIAL_WALL_TIMEOUT_S
         while not self._ended.wait(0.05):
             if stop is not None and stop.is_set():
                 if self.control.current_trial_id == trial_id:
-                    self.study.act(sid, "stop_trial")
+                    self.study.apply(sid, "stop_trial")
                 self._ended.wait(10.0)
                 return None
             if time.monotonic() > deadline:

@@ -418,6 +418,30 @@ class StudyService:
         ``override_dial`` (``start_trial`` only, with a reason): start although the
         absolute dial is not at the initial alpha, a logged deviation.
         """
+        self.apply(
+            session_id,
+            name,
+            reason=reason,
+            success=success,
+            revision=revision,
+            override_dial=override_dial,
+        )
+        return self.view(session_id)
+
+    def apply(
+        self,
+        session_id: int,
+        name: str,
+        *,
+        reason: str | None = None,
+        success: bool | None = None,
+        revision: int | None = None,
+        override_dial: bool = False,
+    ) -> None:
+        """``act`` without building the panel's view after it (a simulated session's driver).
+
+        The same checks, refusals and records as ``act``.
+        """
         if reason is not None and len(reason) > REASON_MAX_LEN:
             raise InvalidError(f"a reason is at most {REASON_MAX_LEN} characters")
         if name in runner.SYSTEM_ACTIONS:
@@ -438,7 +462,6 @@ class StudyService:
             else:
                 self._transition(row, Action(name, reason=reason, success=success))
             self._sync_arm(session_id)
-        return self.view(session_id)
 
     def agency_points(self, row: SessionRow) -> dict[str, Any]:
         """Each rated trial's agency proxy (its mean theta_d) against its SoA answers so far.
