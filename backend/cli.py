@@ -199,6 +199,10 @@ def _cmd_simulate_cohort(args: argparse.Namespace) -> int:
         {
             **figures,
             "worker_utilisation": [round(u, 3) for u in result.worker_utilisation],
+            "worker_cpu_s": [round(c, 1) for c in result.worker_cpu_s],
+            "simulated_s_per_cpu_s": None
+            if result.simulated_s_per_cpu_s is None
+            else round(result.simulated_s_per_cpu_s, 2),
             "physics_only_rtf_per_core": None
             if result.physics_only_rtf is None
             else round(result.physics_only_rtf, 2),

@@ -88,6 +88,15 @@ class CohortResult:
     worker_utilisation: list[float] = field(default_factory=list)
     #: Simulated s per CPU s of physics + IK alone, measured in the workers (mean).
     physics_only_rtf: float | None = None
+    #: CPU seconds each worker process used (all its threads), start to end.
+    worker_cpu_s: list[float] = field(default_factory=list)
+
+    @property
+    def simulated_s_per_cpu_s(self) -> float | None:
+        """Simulated trial seconds per CPU second of the workers: the code's speed, whatever
+        else the machine runs (a cohort on K free cores runs at most K times this)."""
+        cpu = sum(self.worker_cpu_s)
+        return self.simulated_s / cpu if cpu > 0 else None
 
     @property
     def share_of_physics_only(self) -> float | None:
@@ -255,7 +264,7 @@ def _worker(
         store.close()
         wall = time.perf_counter() - wall0
         cpu = time.process_time() - cpu0
-        events.put(("worker_done", index, cpu / wall if wall > 0 else 0.0))
+        events.put(("worker_done", index, cpu / wall if wall > 0 else 0.0, cpu))
 
 
 def physics_only_rtf(robot: Any, simulated_s: float = 2.0) -> float:
@@ -331,6 +340,7 @@ def run_cohort(
     for p in procs:
         p.start()
     trials, simulated_s, utilisation = 0, 0.0, [0.0] * workers
+    cpu_s = [0.0] * workers
     running = set(range(workers))
     errors: list[str] = []
     baselines: list[float] = []
@@ -370,7 +380,7 @@ def run_cohort(
                 elif kind == "baseline":
                     baselines.append(event[2])
                 elif kind == "worker_done":
-                    utilisation[index] = event[2]
+                    utilisation[index], cpu_s[index] = event[2], event[3]
                     running.discard(index)
             for i in list(running):
                 if not procs[i].is_alive() and procs[i].exitcode not in (None, 0):
@@ -385,7 +395,7 @@ def run_cohort(
         interrupted = True
         stop_event.set()
         with contextlib.suppress(KeyboardInterrupt):
-            _drain(events, procs, running, utilisation)
+            _drain(events, procs, running, utilisation, cpu_s)
     for p in procs:
         p.join(30.0)
         if p.is_alive():  # pragma: no cover - a worker that does not stop
@@ -404,10 +414,17 @@ def run_cohort(
         completed=not interrupted and finished == participants,
         worker_utilisation=utilisation,
         physics_only_rtf=sum(baselines) / len(baselines) if baselines else None,
+        worker_cpu_s=cpu_s,
     )
 
 
-def _drain(events: Any, procs: list[Any], running: set[int], utilisation: list[float]) -> None:
+def _drain(
+    events: Any,
+    procs: list[Any],
+    running: set[int],
+    utilisation: list[float],
+    cpu_s: list[float],
+) -> None:
     """After a stop: collect the workers' last reports until they have all exited."""
     deadline = time.monotonic() + 60.0
     while running and time.monotonic() < deadline:
@@ -419,7 +436,7 @@ def _drain(events: Any, procs: list[Any], running: set[int], utilisation: list[f
                     running.discard(i)
             continue
         if event[0] == "worker_done":
-            utilisation[event[1]] = event[2]
+            utilisation[event[1]], cpu_s[event[1]] = event[2], event[3]
             running.discard(event[1])
 
 

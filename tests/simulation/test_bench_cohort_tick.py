@@ -28,6 +28,16 @@ def test_bench_cohort_tick_runs_the_trials_asked_for_and_prints_cpu_figures():
     physics = figures["physics_only_simulated_s_per_cpu_s"]
     assert physics > 0
     assert abs(figures["share_of_physics_only"] - per_cpu / physics) <= 0.01
+    by_thread = figures["cpu_s_by_thread"]
+    assert set(by_thread) == {
+        "control_loop",
+        "sample_writer",
+        "trial_closing",
+        "session_and_study",
+        "other",
+    }
+    assert by_thread["control_loop"] > 0  # the loop ticked the trial
+    assert sum(by_thread.values()) <= figures["cpu_s"] + 0.1
 
 
 def test_bench_cohort_tick_refuses_zero_trials():

@@ -177,5 +177,9 @@ def test_the_cohorts_json_line_has_the_issues_fields() -> None:
         "realtime_factor": 25.0,
         "workers": 2,
     }
+    assert result.simulated_s_per_cpu_s is None  # no worker reported its CPU time
+    result.worker_cpu_s = [12.5, 7.5]
+    assert result.simulated_s_per_cpu_s == 25.0  # 500 simulated s over 20 CPU s
+    assert result.to_json() == line  # the issue's line keeps its fields
     assert [participant_seed(4, i) for i in range(3)] == [participant_seed(4, i) for i in range(3)]
     assert len({participant_seed(4, i) for i in range(50)}) == 50
