@@ -42,6 +42,10 @@ CODE_PREFIX: Final = "SIM"
 #: How long a worker waits for SQLite's write lock (ms): K workers share one file, and on
 #: a loaded machine the other's commit can hold it longer than the service's default.
 WORKER_BUSY_TIMEOUT_MS: Final = 120_000
+#: How often a worker's sample writer commits (wall s): the writer's longest interval that
+#: keeps the study's 100 ms bound; a simulated trial's 20 ms of wall hold ten times as many
+#: ticks as the service's, so fewer, larger transactions cost less per sample.
+WORKER_COMMIT_INTERVAL_S: Final = 0.05
 #: How often the progress bar is redrawn (wall s).
 PROGRESS_INTERVAL_S: Final = 0.5
 #: How often a progress line is written when stderr is not a terminal (a log, wall s).
@@ -84,6 +88,15 @@ class CohortResult:
     worker_utilisation: list[float] = field(default_factory=list)
     #: Simulated s per CPU s of physics + IK alone, measured in the workers (mean).
     physics_only_rtf: float | None = None
+    #: CPU seconds each worker process used (all its threads), start to end.
+    worker_cpu_s: list[float] = field(default_factory=list)
+
+    @property
+    def simulated_s_per_cpu_s(self) -> float | None:
+        """Simulated trial seconds per CPU second of the workers: the code's speed, whatever
+        else the machine runs (a cohort on K free cores runs at most K times this)."""
+        cpu = sum(self.worker_cpu_s)
+        return self.simulated_s / cpu if cpu > 0 else None
 
     @property
     def share_of_physics_only(self) -> float | None:
@@ -183,7 +196,7 @@ def _worker(
     # Not ``DatabaseTrialStore.open``: that marks every running trial interrupted, the other
     # workers' too. The main process migrated the database and recovered it before we started.
     engine = make_engine(url, busy_timeout_ms=WORKER_BUSY_TIMEOUT_MS)
-    store = DatabaseTrialStore(engine, SampleWriter(engine, interval_s=0.02))
+    store = DatabaseTrialStore(engine, SampleWriter(engine, interval_s=WORKER_COMMIT_INTERVAL_S))
     robot = TwinRobot(control_rate_hz=control_rate_hz)
     config = LoopConfig(rate_hz=robot.control_rate_hz)
     sticks = TrialSticks(config.v_max)
@@ -251,7 +264,7 @@ def _worker(
         store.close()
         wall = time.perf_counter() - wall0
         cpu = time.process_time() - cpu0
-        events.put(("worker_done", index, cpu / wall if wall > 0 else 0.0))
+        events.put(("worker_done", index, cpu / wall if wall > 0 else 0.0, cpu))
 
 
 def physics_only_rtf(robot: Any, simulated_s: float = 2.0) -> float:
@@ -327,6 +340,7 @@ def run_cohort(
     for p in procs:
         p.start()
     trials, simulated_s, utilisation = 0, 0.0, [0.0] * workers
+    cpu_s = [0.0] * workers
     running = set(range(workers))
     errors: list[str] = []
     baselines: list[float] = []
@@ -366,7 +380,7 @@ def run_cohort(
                 elif kind == "baseline":
                     baselines.append(event[2])
                 elif kind == "worker_done":
-                    utilisation[index] = event[2]
+                    utilisation[index], cpu_s[index] = event[2], event[3]
                     running.discard(index)
             for i in list(running):
                 if not procs[i].is_alive() and procs[i].exitcode not in (None, 0):
@@ -381,7 +395,7 @@ def run_cohort(
         interrupted = True
         stop_event.set()
         with contextlib.suppress(KeyboardInterrupt):
-            _drain(events, procs, running, utilisation)
+            _drain(events, procs, running, utilisation, cpu_s)
     for p in procs:
         p.join(30.0)
         if p.is_alive():  # pragma: no cover - a worker that does not stop
@@ -400,10 +414,17 @@ def run_cohort(
         completed=not interrupted and finished == participants,
         worker_utilisation=utilisation,
         physics_only_rtf=sum(baselines) / len(baselines) if baselines else None,
+        worker_cpu_s=cpu_s,
     )
 
 
-def _drain(events: Any, procs: list[Any], running: set[int], utilisation: list[float]) -> None:
+def _drain(
+    events: Any,
+    procs: list[Any],
+    running: set[int],
+    utilisation: list[float],
+    cpu_s: list[float],
+) -> None:
     """After a stop: collect the workers' last reports until they have all exited."""
     deadline = time.monotonic() + 60.0
     while running and time.monotonic() < deadline:
@@ -415,7 +436,7 @@ def _drain(events: Any, procs: list[Any], running: set[int], utilisation: list[f
                     running.discard(i)
             continue
         if event[0] == "worker_done":
-            utilisation[event[1]] = event[2]
+            utilisation[event[1]], cpu_s[event[1]] = event[2], event[3]
             running.discard(event[1])
 
 
