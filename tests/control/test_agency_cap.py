@@ -62,7 +62,7 @@ def test_alpha_used_is_the_requested_when_the_requested_keeps_within_theta_max(
 
 
 def unit_perpendicular(u: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """A unit vector perpendicular to unit ``u``: ``w`` with its ``u`` part removed, or a fallback."""
+    """A unit vector perpendicular to unit ``u``: ``w`` less its ``u`` part, or a fallback."""
     for candidate in (w, np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])):
         p = candidate - float(np.dot(candidate, u)) * u
         if np.linalg.norm(p) > 1e-3:
