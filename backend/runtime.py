@@ -19,6 +19,7 @@ from backend.control.loop import LoopConfig, RealTimeClock
 from backend.control.service import ControlService, ServiceError
 from backend.inputs.hub import InputHub
 from backend.inputs.mappings import GamepadMappings
+from backend.replay.process import ReplayProcess
 from backend.robots.base import Robot
 from backend.robots.twin import TwinRobot
 from backend.storage.store import DatabaseTrialStore
@@ -144,6 +145,8 @@ class Runtime:
         if cut:
             log.warning("sessions %s resume with an interrupted trial to re-run", cut)
         self.view: ViewService | None = None
+        #: The replay the panel opened (``soalab replay`` in a child process), if any.
+        self.replay = ReplayProcess(settings.resolved_database_url, settings.data_dir)
         self.viser_port: int | None = None
         self.viser_experimenter_port: int | None = None
 
@@ -182,6 +185,7 @@ class Runtime:
     def stop(self) -> None:
         """Close the running trial as interrupted, stop the arm, flush and close storage."""
         try:
+            self.replay.stop()
             if self.server_devices is not None:
                 self.server_devices.stop()
             if self.view is not None:

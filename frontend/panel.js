@@ -231,11 +231,51 @@
   }
 
   // --- trials -----------------------------------------------------------------------------
+  // Each ended trial has a Replay button (a new tab with the replay page); checking two
+  // trials' "pair" boxes replays them side by side (a perception pair, say). The table is
+  // rebuilt only when the list changed, so a button is not replaced under the finger.
+  const picked = new Set();
+  let trialsKey = null;
+  const replayable = (t) => t.status && t.status !== "running" && !t.blinded;
+
+  function openReplay(ids) {
+    // The tab is opened at the click (a later window.open would be blocked as a pop-up).
+    const tab = window.open("", "_blank");
+    guarded(async () => {
+      try {
+        const res = await api("POST", "/api/replay", { trials: ids });
+        say(`replay of trial ${ids.join(" and ")} opened in a new tab`, true);
+        if (tab) tab.location.href = res.url;
+        else window.location.href = res.url;
+      } catch (err) {
+        if (tab) tab.close();
+        throw err;
+      }
+    });
+  }
+
+  function showPicked() {
+    const ids = [...picked];
+    $("replay-pair").disabled = ids.length !== 2;
+    $("replay-pair").textContent = ids.length === 2
+      ? `Replay ${ids[0]} and ${ids[1]} side by side` : "Replay two checked trials side by side";
+  }
+  $("replay-pair").addEventListener("click", () => {
+    if (picked.size === 2) openReplay([...picked].sort((a, b) => a - b));
+  });
+
   async function refreshTrials() {
     const rows = await api("GET", "/api/trials?limit=15");
     reportTrialOutcome(rows);
+    const key = JSON.stringify(rows);
+    if (key === trialsKey) return;
+    trialsKey = key;
     const body = $("trials");
     body.innerHTML = "";
+    for (const id of [...picked]) {
+      const t = rows.find((r) => r.id === id);
+      if (!t || !replayable(t)) picked.delete(id);
+    }
     for (const t of rows) {
       const tr = document.createElement("tr");
       const alpha = t.blinded ? "blind" : t.alpha_mode === "fixed" ? fmt(t.alpha_initial, 2) : `dial ${fmt(t.alpha_initial, 2)}`;
@@ -245,8 +285,32 @@
         t.blinded ? "blind" : (t.alpha_changes ?? "–"),
         t.blinded ? "blind" : deg(t.theta_d_mean_rad)];
       for (const c of cells) { const td = document.createElement("td"); td.textContent = c; tr.appendChild(td); }
+      const td = document.createElement("td");
+      if (replayable(t)) {
+        const b = document.createElement("button");
+        b.className = "small";
+        b.textContent = "Replay";
+        b.title = `replay trial ${t.id} from its samples (a new tab)`;
+        b.dataset.testid = `replay-${t.id}`;
+        b.addEventListener("click", () => openReplay([t.id]));
+        const box = document.createElement("input");
+        box.type = "checkbox";
+        box.title = "pick for a side-by-side replay (two trials)";
+        box.dataset.testid = `pick-${t.id}`;
+        box.checked = picked.has(t.id);
+        box.addEventListener("change", () => {
+          if (box.checked) {
+            if (picked.size >= 2) { box.checked = false; say("two trials side by side at most: uncheck one first"); return; }
+            picked.add(t.id);
+          } else picked.delete(t.id);
+          showPicked();
+        });
+        td.append(b, " ", box);
+      }
+      tr.appendChild(td);
       body.appendChild(tr);
     }
+    showPicked();
   }
 
   // --- input and mapping -------------------------------------------------------------------

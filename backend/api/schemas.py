@@ -118,6 +118,23 @@ class ParticipantCreate(Strict):
     )
 
 
+class ReplayOpen(Strict):
+    """Replay recorded trials in the panel: one, or two side by side (a perception pair)."""
+
+    trials: list[int] = Field(
+        min_length=1, max_length=2, description="trial ids: one, or two side by side"
+    )
+
+    @field_validator("trials")
+    @classmethod
+    def _distinct_positive(cls, trials: list[int]) -> list[int]:
+        if any(n < 1 for n in trials):
+            raise ValueError(f"trial ids are positive, got {trials}")
+        if len(set(trials)) != len(trials):
+            raise ValueError(f"two different trials side by side, got {trials}")
+        return trials
+
+
 class SessionCreate(Strict):
     """Open a session for an enrolled participant."""
 

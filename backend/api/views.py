@@ -6,13 +6,16 @@ through the service's own port and its checks:
 
 - ``/view/experimenter/``: the experimenter's view, with the overlays; the
   experimenter's login (cookie or bearer header), like every experimenter route.
+- ``/view/replay/``: the replay the panel opened (``POST /api/replay``: a
+  recorded trial, or two side by side, in ``soalab replay``'s page, run by the
+  service in a child process); the experimenter's login, like the live view.
 - ``/view/display/<token>/``: the participant display; the display link's own
   token (generated at each start, shown in the panel as a link and a QR code).
   The token opens this page and nothing else. Without it, or with a wrong one,
   the page and its WebSocket are refused (404, close 1008).
 
 viser's page opens its WebSocket at its own address (without the trailing
-slash): ``/view/experimenter`` and ``/view/display/<token>``. A page's messages
+slash): ``/view/experimenter``, ``/view/replay`` and ``/view/display/<token>``. A page's messages
 to a view are capped in size (``VIEW_MAX_MESSAGE_BYTES``) and rate
 (``VIEW_MAX_MESSAGES_PER_S``); a page past either is disconnected. The views
 take no commands that reach the robot.
@@ -29,7 +32,7 @@ from typing import Any, Final
 import httpx
 import segno
 import websockets
-from fastapi import APIRouter, Depends, Request, WebSocket
+from fastapi import APIRouter, Depends, HTTPException, Request, WebSocket, status
 from fastapi.responses import JSONResponse, RedirectResponse, Response
 from starlette.requests import HTTPConnection
 from websockets.asyncio.client import ClientConnection, connect
@@ -37,7 +40,9 @@ from websockets.typing import Subprotocol
 
 from backend.api.access import UNAUTHORIZED_DETAIL, is_experimenter, require_experimenter
 from backend.api.limits import MessageRate
+from backend.api.schemas import ReplayOpen
 from backend.config import is_loopback
+from backend.replay.process import ReplayStartError
 from backend.runtime import Runtime
 
 log = logging.getLogger(__name__)
@@ -208,6 +213,88 @@ async def experimenter_view_socket(websocket: WebSocket) -> None:
         await websocket.close(code=1008, reason="log in with the experimenter's secret")
         return
     await _relay_ws(websocket, _port(websocket, "experimenter"), "experimenter")
+
+
+# -- the replay the panel opened -----------------------------------------------------------
+
+_NO_REPLAY: Final = "no replay is open: choose Replay on a recorded trial in the panel"
+
+
+def _replay_port(conn: HTTPConnection) -> int | None:
+    rt = _runtime(conn)
+    return None if rt is None else rt.replay.port
+
+
+@router.get("/view/replay", include_in_schema=False)
+def replay_view_root() -> RedirectResponse:
+    """The replay's page lives at the folder's address (its assets are relative)."""
+    return RedirectResponse("/view/replay/")
+
+
+@router.get("/view/replay/{path:path}", include_in_schema=False)
+async def replay_view(path: str, request: Request) -> Response:
+    """The replay's page (behind the experimenter's login)."""
+    if not is_experimenter(request):
+        return _unauthorized()
+    port = _replay_port(request)
+    if port is None:
+        return JSONResponse({"detail": _NO_REPLAY}, status_code=404)
+    return await _relay_http(request, port, path)
+
+
+@router.websocket("/view/replay")
+async def replay_view_socket(websocket: WebSocket) -> None:
+    """The replay page's WebSocket (behind the experimenter's login)."""
+    if not is_experimenter(websocket):
+        await websocket.close(code=1008, reason="log in with the experimenter's secret")
+        return
+    port = _replay_port(websocket)
+    if port is None:
+        await websocket.close(code=1011, reason=_NO_REPLAY)
+        return
+    await _relay_ws(websocket, port, "replay")
+
+
+@api.post("/replay")
+def open_replay(body: ReplayOpen, request: Request) -> dict[str, Any]:
+    """Replay recorded trials (one, or two side by side) at ``/view/replay/``.
+
+    Replaces the replay open before. Refused: a trial that is not there (404),
+    still running, or in a blind perception test (409: the replay shows its
+    alpha and theta_d), or that the replay cannot read (409, its message).
+    """
+    rt = _runtime(request)
+    if rt is None:
+        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, "the service is starting")
+    for trial_id in body.trials:
+        trial = rt.store.get_trial(trial_id)
+        if trial is None:
+            raise HTTPException(status.HTTP_404_NOT_FOUND, f"no trial {trial_id}")
+        if trial.get("status") == "running":
+            raise HTTPException(
+                status.HTTP_409_CONFLICT,
+                f"trial {trial_id} is still running: replay it once it has ended",
+            )
+        if rt.study.mask_trials([trial])[0].get("blinded"):
+            raise HTTPException(
+                status.HTTP_409_CONFLICT,
+                f"trial {trial_id} is in a blind perception test and the replay shows its "
+                "alpha: replay it after the test, or unblind the session (with a reason) first",
+            )
+    try:
+        rt.replay.open(body.trials)
+    except ReplayStartError as exc:
+        raise HTTPException(status.HTTP_409_CONFLICT, f"cannot replay: {exc}") from exc
+    return {"url": "/view/replay/", "trials": body.trials}
+
+
+@api.delete("/replay")
+def close_replay(request: Request) -> dict[str, bool]:
+    """Close the replay, if one is open."""
+    rt = _runtime(request)
+    if rt is not None:
+        rt.replay.stop()
+    return {"closed": True}
 
 
 # -- the participant display -------------------------------------------------------------------

@@ -5,5 +5,6 @@ export (:class:`~backend.replay.recording.TrialRecording`). ``pose``: the
 twin's scene posed from a sample's recorded joint angles (kinematics only, no
 physics). ``clock``: play, pause, scrub and speed. ``view``: the replay page
 (viser), one trial or two side by side, with theta_d and alpha plotted over time.
-``soalab replay`` (``backend.cli``) opens it.
+``soalab replay`` (``backend.cli``) opens it; ``process``: the replay the panel
+opens, that command in a child process of the service.
 """
