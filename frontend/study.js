@@ -27,6 +27,17 @@
     return node;
   };
 
+  // The protocol's choices beyond the paper, in short ("" for the paper's protocol).
+  function conditionText(options) {
+    const o = options || {};
+    const parts = [];
+    if (o.preference_alpha_cap === "agency_cap") {
+      parts.push(`agency cap θmax ${(o.preference_theta_max_rad * 180 / Math.PI).toFixed(0)}°`);
+    }
+    if (o.preference_goal_inference) parts.push("goal inferred");
+    return parts.join(", ");
+  }
+
   // --- participants ------------------------------------------------------------------------
   async function refreshParticipants() {
     const rows = await api("GET", "/api/participants");
@@ -48,7 +59,8 @@
       }));
       const done = p.sessions.filter((s) => s.status === "completed").length;
       body.append(el("tr", {},
-        el("td", { textContent: p.code }), el("td", { textContent: String(p.seed) }),
+        el("td", { textContent: p.code + (conditionText(p.options) ? ` (${conditionText(p.options)})` : "") }),
+        el("td", { textContent: String(p.seed) }),
         el("td", { textContent: done ? `${done} completed` : "–" }), el("td", {}, button)));
     }
   }
@@ -57,13 +69,18 @@
     ev.preventDefault();
     guarded(async () => {
       const seed = $("enrol-seed").value.trim();
+      const cap = $("enrol-cap").value.trim();
       const p = await api("POST", "/api/participants", {
         code: $("enrol-code").value.trim(),
         seed: seed === "" ? null : Number(seed),
         notes: $("enrol-notes").value,
+        agency_cap_theta_max_deg: cap === "" ? null : Number(cap),
+        goal_inference: $("enrol-goal-inference").checked,
       });
       $("enrol-form").reset();
-      say(`enrolled ${p.code} (seed ${p.seed}, plan v${p.plan_version}, ${p.steps_total} steps)`, true);
+      const beyond = conditionText(p.options);
+      say(`enrolled ${p.code} (seed ${p.seed}, plan v${p.plan_version}, ${p.steps_total} steps` +
+        (beyond ? `; ${beyond}` : "") + ")", true);
       await refreshParticipants();
     });
   });
@@ -140,6 +157,8 @@
     else if (step.alpha_mode === "dial") parts.push(`dial from ${step.alpha}`);
     else parts.push(`α fixed ${step.alpha}`);
     parts.push(step.show_alpha ? "α bar shown" : "α bar hidden");
+    if (step.alpha_cap === "agency_cap") parts.push(`agency cap θmax ${(step.theta_max_rad * 180 / Math.PI).toFixed(0)}°`);
+    if (step.goal_source === "inferred") parts.push(`goal inferred among ${step.goal_candidates.join(", ")}`);
     if (step.repeatable) parts.push("repeatable");
     if (step.data_collection) parts.push("recorded");
     return parts.join(" · ");

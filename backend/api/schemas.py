@@ -116,6 +116,14 @@ class ParticipantCreate(Strict):
             "this theta_max (degrees); default: the paper's protocol, no cap"
         ),
     )
+    goal_inference: bool = Field(
+        False,
+        description=(
+            "run the final training and the preference study with the goal inferred: both "
+            "experimental objects on the table, the robot not told which; default: the "
+            "paper's protocol, the goal known"
+        ),
+    )
 
 
 class ReplayOpen(Strict):

@@ -40,11 +40,17 @@ async def study_error_handler(request: Request, exc: Exception) -> JSONResponse:
 @router.post("/participants", status_code=status.HTTP_201_CREATED)
 def enrol(body: ParticipantCreate, rt: RuntimeDep) -> dict[str, Any]:
     """Enrol a participant; the plan is drawn from the seed and stored now."""
+    capped = body.agency_cap_theta_max_deg is not None
     options = None
-    if body.agency_cap_theta_max_deg is not None:
+    if capped or body.goal_inference:
         options = PlanOptions(
-            preference_alpha_cap=AlphaCap.AGENCY_CAP,
-            preference_theta_max_rad=math.radians(body.agency_cap_theta_max_deg),
+            preference_alpha_cap=AlphaCap.AGENCY_CAP if capped else AlphaCap.NONE,
+            preference_theta_max_rad=(
+                math.radians(body.agency_cap_theta_max_deg)
+                if body.agency_cap_theta_max_deg is not None
+                else None
+            ),
+            preference_goal_inference=body.goal_inference,
         )
     return rt.study.enrol(body.code, body.seed, body.notes, options)
 

@@ -35,8 +35,11 @@ The protocol (paper, "Study design"), with the choices the paper leaves open:
 Beyond the paper, ``PlanOptions`` lets a protocol run the final training and
 the preference study under the agency cap (``alpha_cap = agency_cap`` with
 ``theta_max_rad``: the dial's alpha is lowered where it would turn the arm more
-than theta_max away from the joystick). The random draws do not depend on the
-options: the same seed gives the same order under either condition.
+than theta_max away from the joystick), and under goal inference
+(``goal_source = inferred``: both experimental objects stand on the table at
+the trial's pose, the trial's own and the other one, and the robot infers
+which the participant heads for instead of being told). The random draws do
+not depend on the options: the same seed gives the same order under any of them.
 """
 
 from __future__ import annotations
@@ -48,7 +51,7 @@ from typing import Any, Final, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from backend.vocabulary import AlphaCap, AlphaMode, PerceptionAnswer, StudyPhase
+from backend.vocabulary import AlphaCap, AlphaMode, GoalSource, PerceptionAnswer, StudyPhase
 
 GENERATOR: Final = "soalab.paper_protocol"
 PLAN_VERSION: Final = 1
@@ -65,6 +68,8 @@ CONDITIONS: Final[tuple[tuple[str, str], ...]] = (
     ("golf_ball", "near"),
     ("golf_ball", "far"),
 )
+#: The experimental objects, in the conditions' order (goal inference's candidates).
+EXPERIMENTAL_OBJECTS: Final[tuple[str, ...]] = tuple(dict.fromkeys(t for t, _ in CONDITIONS))
 #: Phases in protocol order, with the title the panel shows.
 PHASES: Final[dict[StudyPhase, str]] = {
     StudyPhase.DEMOGRAPHICS: "Demographics",
@@ -110,6 +115,12 @@ class Step(BaseModel):
     delta: float | None = Field(None, description="perception round's |alpha_1 - alpha_2|")
     alpha_cap: AlphaCap = Field(AlphaCap.NONE, description="what may lower the requested alpha")
     theta_max_rad: float | None = Field(None, description="the agency cap's bound (rad)")
+    goal_source: GoalSource = Field(
+        GoalSource.KNOWN, description="known: the robot is told the goal; inferred: it infers it"
+    )
+    goal_candidates: tuple[str, ...] = Field(
+        (), description="goal inference's candidates (task/goal), the trial's own first"
+    )
     # Survey steps.
     instruments: tuple[str, ...] = Field(
         (), description="instrument ids, one screen each, in order"
@@ -157,6 +168,8 @@ class PlanOptions(BaseModel):
     preference_alpha_cap: AlphaCap = AlphaCap.NONE
     #: The agency cap's theta_max (rad, in (0, pi]); set exactly when the cap is.
     preference_theta_max_rad: float | None = Field(None, gt=0.0, le=math.pi)
+    #: The final training and the preference study with the goal inferred, not told.
+    preference_goal_inference: bool = False
 
     def model_post_init(self, context: Any, /) -> None:
         """The cap and its theta_max come together."""
@@ -377,7 +390,7 @@ def _trial(
         phase=phase,
         kind="trial",
         title=f"{PHASES[phase]}: {OBJECT_NAMES[task]}, {GOAL_NAMES[goal]}",
-        placement=_placement(task, goal),
+        placement=extra.pop("placement", None) or _placement(task, goal),
         task=task,
         goal=goal,
         alpha_mode=alpha_mode,
@@ -494,12 +507,31 @@ def _perception(steps: _Steps, rounds: Sequence[PerceptionRound]) -> None:
         )
 
 
-def _assistance(options: PlanOptions) -> dict[str, Any]:
-    """The assistance fields of the final training's and the preference study's trials."""
-    return {
+def _assistance(options: PlanOptions, c: Condition) -> dict[str, Any]:
+    """The assistance fields of a final training or preference trial of condition ``c``.
+
+    Under goal inference the candidates are the trial's object at its pose and the other
+    experimental object at the same pose (the two stand apart on the table).
+    """
+    fields: dict[str, Any] = {
         "alpha_cap": options.preference_alpha_cap,
         "theta_max_rad": options.preference_theta_max_rad,
     }
+    if options.preference_goal_inference:
+        others = [t for t in EXPERIMENTAL_OBJECTS if t != c.task]
+        fields["goal_source"] = GoalSource.INFERRED
+        fields["goal_candidates"] = (f"{c.task}/{c.goal}", *(f"{t}/{c.goal}" for t in others))
+        fields["placement"] = _placement_inferred(c.task, c.goal, others)
+    return fields
+
+
+def _placement_inferred(task: str, goal: str, others: Sequence[str]) -> str:
+    also = " and ".join(f"{OBJECT_NAMES[t]} at {GOAL_NAMES[goal]}" for t in others)
+    return (
+        f"Place {OBJECT_NAMES[task]} at {GOAL_NAMES[goal]}, and also {also} (goal inference: "
+        "the robot is not told which one the participant goes for); the arm goes to its "
+        "start pose."
+    )
 
 
 def _final_training(steps: _Steps, conditions: Sequence[Condition], options: PlanOptions) -> None:
@@ -520,7 +552,7 @@ def _final_training(steps: _Steps, conditions: Sequence[Condition], options: Pla
             alpha_mode=AlphaMode.DIAL,
             alpha=DIAL_START,
             show_alpha=True,
-            **_assistance(options),
+            **_assistance(options, c),
         )
 
 
@@ -543,5 +575,5 @@ def _preference(steps: _Steps, conditions: Sequence[Condition], options: PlanOpt
             alpha=DIAL_START,
             show_alpha=True,
             data_collection=True,
-            **_assistance(options),
+            **_assistance(options, c),
         )

@@ -229,7 +229,7 @@ class StudyService:
     ) -> dict[str, Any]:
         """Enrol a participant under a pseudonymous ``code``; the plan is drawn and stored now.
 
-        ``options``: the protocol's choices beyond the paper (the agency cap).
+        ``options``: the protocol's choices beyond the paper (the agency cap, goal inference).
         """
         code = code.strip()
         if not code or len(code) > CODE_MAX_LEN or not set(code) <= CODE_CHARS:
@@ -283,6 +283,8 @@ class StudyService:
             "notes": row["notes"],
             "created_at": row["created_at"],
             "steps_total": len(plan["steps"]),
+            # The protocol's choices beyond the paper (absent in plans stored before them).
+            "options": plan.get("options") or {},
         }
 
     # -- sessions ---------------------------------------------------------------------------
@@ -551,7 +553,12 @@ class StudyService:
             step.alpha,
             show_alpha=step.show_alpha,
             blind=is_blind(step, state),
-            assistance=Assistance(alpha_cap=step.alpha_cap, theta_max_rad=step.theta_max_rad),
+            assistance=Assistance(
+                alpha_cap=step.alpha_cap,
+                theta_max_rad=step.theta_max_rad,
+                goal_source=step.goal_source,
+                goal_candidates=step.goal_candidates,
+            ),
         )
 
     def _waits_for_start(self, step: Step | None, state: SessionState) -> bool:

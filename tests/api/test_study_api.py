@@ -472,3 +472,45 @@ def _export_and_plan_wait_for_the_blind_test(client: TestClient) -> None:
     report = client.get("/api/analysis")
     assert report.status_code == 200
     assert report.headers["content-type"].startswith("text/html")
+
+
+def test_goal_inference_chosen_at_enrolment_runs_and_is_recorded_with_the_trial(
+    client: TestClient,
+):
+    participant = enrol(client, goal_inference=True)
+    assert participant["options"]["preference_goal_inference"] is True
+    assert participant["options"]["preference_alpha_cap"] == "none"
+    sid = ok(client.post("/api/sessions", json={"participant_id": participant["id"]}), 201)["id"]
+    # Before the final training the goal is known, as in the paper.
+    at = skip_to(client, sid, "assist_training/cylinder-near")
+    assert (at["step"]["goal_source"], at["step"]["goal_candidates"]) == ("known", [])
+
+    at = skip_to(client, sid, "final_training/1")
+    step = at["step"]
+    own = f"{step['task']}/{step['goal']}"
+    other = "golf_ball" if step["task"] == "cylinder" else "cylinder"
+    assert step["goal_source"] == "inferred"
+    assert step["goal_candidates"] == [own, f"{other}/{step['goal']}"]
+    assert "goal inference" in at["guidance"]["placement"]
+
+    running = ok(act(client, sid, "start_trial"))
+    trial_id = running["trial_id"]
+    ok(act(client, sid, "stop_trial"))
+    assert wait_until(lambda: view(client, sid)["stage"] != "running", 10.0)
+    trial = ok(client.get(f"/api/trials/{trial_id}"))
+    assert trial["goal_source"] == "inferred"
+    assert trial["goal_candidates"] == f"{own} {other}/{step['goal']}"
+    assert 0.0 < trial["goal_threshold"] < 1.0
+    assert trial["alpha_cap"] == "none"
+
+
+def test_the_paper_protocol_is_recorded_as_the_goal_known(client: TestClient):
+    participant = enrol(client)
+    assert participant["options"]["preference_goal_inference"] is False
+    sid = ok(client.post("/api/sessions", json={"participant_id": participant["id"]}), 201)["id"]
+    skip_to(client, sid, "final_training/1")
+    trial_id = ok(act(client, sid, "start_trial"))["trial_id"]
+    ok(act(client, sid, "stop_trial"))
+    assert wait_until(lambda: view(client, sid)["stage"] != "running", 10.0)
+    trial = ok(client.get(f"/api/trials/{trial_id}"))
+    assert (trial["goal_source"], trial["goal_candidates"]) == ("known", None)

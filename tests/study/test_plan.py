@@ -447,7 +447,7 @@ def test_a_plan_stored_before_the_options_existed_still_loads_as_the_papers():
     data = draw_plan(3).to_json_dict()
     del data["options"]
     for step in data["steps"]:
-        del step["alpha_cap"], step["theta_max_rad"]
+        del step["alpha_cap"], step["theta_max_rad"], step["goal_source"], step["goal_candidates"]
     assert load_plan(data) == draw_plan(3)
 
 
@@ -458,3 +458,38 @@ def test_an_agency_cap_without_theta_max_is_refused():
         PlanOptions(preference_alpha_cap="agency_cap")
     with pytest.raises(ValueError, match="theta_max"):
         PlanOptions(preference_theta_max_rad=0.5)
+
+
+# --- goal inference as a protocol option --------------------------------------------------
+
+
+def test_the_goal_inference_option_infers_the_goal_in_final_training_and_preference_only():
+    from backend.study.plan import PlanOptions  # noqa: PLC0415
+
+    inferred = draw_plan(7, PlanOptions(preference_goal_inference=True))
+    paper = draw_plan(7)
+    assert inferred.preference_trials == paper.preference_trials
+    assert [s.id for s in inferred.steps] == [s.id for s in paper.steps]
+    for step in inferred.steps:
+        if step.kind == "trial" and step.phase in ("final_training", "preference"):
+            other = "golf_ball" if step.task == "cylinder" else "cylinder"
+            assert step.goal_source == "inferred"
+            assert step.goal_candidates == (f"{step.task}/{step.goal}", f"{other}/{step.goal}")
+            assert "goal inference" in (step.placement or "")
+        else:
+            assert (step.goal_source, step.goal_candidates) == ("known", ())
+    assert load_plan(inferred.to_json_dict()) == inferred
+
+
+def test_goal_inference_and_the_agency_cap_combine():
+    import math  # noqa: PLC0415
+
+    from backend.study.plan import PlanOptions  # noqa: PLC0415
+
+    options = PlanOptions(
+        preference_alpha_cap="agency_cap",
+        preference_theta_max_rad=math.radians(20),
+        preference_goal_inference=True,
+    )
+    step = draw_plan(2, options).step("preference/1")
+    assert (step.alpha_cap, step.goal_source) == ("agency_cap", "inferred")
