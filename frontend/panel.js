@@ -162,7 +162,7 @@
     const y = (v) => (H - pad - (H - 2 * pad) * Math.min(Math.max(v, 0), 1)).toFixed(1);
     const theta = [], alpha = [];
     for (const [t, th, a] of pts) {
-      if (th !== null && th !== undefined) theta.push(`${x(t)},${y(th / (Math.PI / 2))}`);
+      if (th !== null && th !== undefined) theta.push(`${x(t)},${y(th / Math.PI)}`);
       if (a !== null && a !== undefined) alpha.push(`${x(t)},${y(a)}`);
     }
     svgLine(svg, "monitor-theta", "#c0392b", theta);
