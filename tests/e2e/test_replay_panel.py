@@ -4,13 +4,16 @@ The panel's "Recent trials" has a Replay button per ended trial; it opens the
 replay (``soalab replay``, run by the service, relayed at ``/view/replay/``) in
 a new tab, with its controls (play/pause, the time slider, the speed) and its
 plot of theta_d and alpha; scrubbing moves the shown time. Two checked trials
-replay side by side.
+replay side by side. With ``SOALAB_SCREENSHOT_DIR`` set, the panel's "Recent trials"
+is saved there as ``panel-replay.png`` (the README's picture).
 """
 
 from __future__ import annotations
 
+import os
 import re
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 from playwright.sync_api import Browser, Page, expect
@@ -22,6 +25,7 @@ from tests.e2e.conftest import Server, start_server
 REPLAY_UP_MS = 240_000
 #: The replay page's software WebGL can hold the tab's main thread for seconds at a time.
 PAGE_BUSY_MS = 120_000
+SHOTS = os.environ.get("SOALAB_SCREENSHOT_DIR")
 _SHOWN_T = re.compile(r"t = (\d+\.\d{3}) s · tick")
 
 
@@ -109,16 +113,17 @@ def test_replay_from_the_panel_shows_its_controls_and_plot_and_scrubs(
     expect(replay.get_by_text(_SHOWN_T)).to_contain_text("t = 0.000 s", timeout=PAGE_BUSY_MS)
 
     # The speed, then play and pause: the shown time moves on, and then holds.
+    # (The page never navigates: a click need not wait for the busy tab to say so.)
     speed = replay.get_by_role("combobox", name="speed")
-    speed.click()
-    replay.get_by_role("option", name="0.1x").click()
+    speed.click(no_wait_after=True)
+    replay.get_by_role("option", name="0.1x").click(no_wait_after=True)
     expect(speed).to_have_value("0.1x", timeout=PAGE_BUSY_MS)
     toggle = replay.get_by_role("button", name=re.compile(r"^(Play|Pause)$"))
-    toggle.click()
+    toggle.click(no_wait_after=True)
     expect(replay.get_by_text(_SHOWN_T)).not_to_have_text(
         re.compile(r"t = 0\.000 s"), timeout=PAGE_BUSY_MS
     )
-    toggle.click()
+    toggle.click(no_wait_after=True)
     expect(toggle).to_have_text("Play", timeout=PAGE_BUSY_MS)
     paused_at = shown_time(replay)
     assert 0.0 < paused_at < end  # at a tenth of real time, well before the end
@@ -132,6 +137,9 @@ def test_replay_from_the_panel_shows_its_controls_and_plot_and_scrubs(
     page.get_by_test_id(f"pick-{first}").check()
     page.get_by_test_id(f"pick-{second}").check()
     expect(pair).to_be_enabled()
+    if SHOTS:  # the README's picture of the panel's replay actions
+        Path(SHOTS).mkdir(parents=True, exist_ok=True)
+        page.get_by_test_id("recent-trials").screenshot(path=str(Path(SHOTS) / "panel-replay.png"))
     with page.expect_popup(timeout=REPLAY_UP_MS) as popup:
         pair.click()
     replay = popup.value
