@@ -116,6 +116,31 @@ class ParticipantCreate(Strict):
             "this theta_max (degrees); default: the paper's protocol, no cap"
         ),
     )
+    goal_inference: bool = Field(
+        False,
+        description=(
+            "run the final training and the preference study with the goal inferred: both "
+            "experimental objects on the table, the robot not told which; default: the "
+            "paper's protocol, the goal known"
+        ),
+    )
+
+
+class ReplayOpen(Strict):
+    """Replay recorded trials in the panel: one, or two side by side (a perception pair)."""
+
+    trials: list[int] = Field(
+        min_length=1, max_length=2, description="trial ids: one, or two side by side"
+    )
+
+    @field_validator("trials")
+    @classmethod
+    def _distinct_positive(cls, trials: list[int]) -> list[int]:
+        if any(n < 1 for n in trials):
+            raise ValueError(f"trial ids are positive, got {trials}")
+        if len(set(trials)) != len(trials):
+            raise ValueError(f"two different trials side by side, got {trials}")
+        return trials
 
 
 class SessionCreate(Strict):
