@@ -82,7 +82,7 @@ class Settings(BaseSettings):
     viser_experimenter_port: int = Field(
         8081, ge=0, le=65535, description="experimenter 3D view with overlays (viser)"
     )
-    view_rate_hz: float = Field(30.0, ge=1, le=60, description="3D view update rate")
+    view_rate_hz: float = Field(60.0, ge=1, le=60, description="3D view update rate (Hz)")
     input_timeout_s: float = Field(
         0.1, gt=0, le=1.0, description="input older than this stops the arm"
     )

@@ -1,6 +1,6 @@
 """The thread that feeds the 3D displays from the control side's latest state.
 
-:class:`ViewPublisher` wakes at ``rate_hz`` (default 30), takes one
+:class:`ViewPublisher` wakes at ``rate_hz`` (default 60), takes one
 :class:`~backend.view.frame.ViewFrame` through the callable it was given, and
 hands it to each display (:meth:`backend.view.displays.Display.apply`). It
 shares the GIL with the 500 Hz control loop, so each frame's Python work is kept
@@ -29,7 +29,7 @@ log = logging.getLogger(__name__)
 
 MIN_RATE_HZ = 1.0
 MAX_RATE_HZ = 60.0
-DEFAULT_RATE_HZ = 30.0
+DEFAULT_RATE_HZ = 60.0
 #: After this many logged failures, only every ``_LOG_EVERY``-th is logged (with its count).
 _LOG_FIRST = 5
 _LOG_EVERY = 100
