@@ -216,7 +216,7 @@ class _Service:
     def __init__(self, settings: Any) -> None:
         import uvicorn  # noqa: PLC0415
 
-        from backend.main import create_app  # noqa: PLC0415
+        from backend.main import create_app, socket_options  # noqa: PLC0415
 
         self.app = create_app(settings)
         self.base_url = f"http://127.0.0.1:{settings.port}"
@@ -224,7 +224,7 @@ class _Service:
             self.app,
             host="127.0.0.1",
             port=settings.port,
-            ws_max_size=settings.ws_max_message_bytes,
+            **socket_options(settings),
             log_level="warning",
             timeout_graceful_shutdown=5,
         )

@@ -334,9 +334,8 @@ def _settings(**flags: Any) -> Settings:
 def _cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn  # noqa: PLC0415
 
-    from backend.api.views import VIEW_MAX_MESSAGE_BYTES  # noqa: PLC0415
     from backend.control.realtime import raise_service_priority  # noqa: PLC0415
-    from backend.main import create_app  # noqa: PLC0415
+    from backend.main import create_app, socket_options  # noqa: PLC0415
 
     settings = _settings(
         host=args.host,
@@ -378,9 +377,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         create_app(settings),
         host=settings.host,
         port=settings.port,
-        # The input socket checks its own, smaller cap; the 3D views' relay checks theirs.
-        ws_max_size=max(settings.ws_max_message_bytes, VIEW_MAX_MESSAGE_BYTES),
-        ws_per_message_deflate=False,
+        **socket_options(settings),
         log_level="info" if args.verbose else "warning",
         timeout_graceful_shutdown=5,
     )

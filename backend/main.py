@@ -7,6 +7,7 @@ import secrets
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
+from typing import Any
 
 from fastapi import FastAPI
 from fastapi.responses import FileResponse, RedirectResponse
@@ -45,6 +46,20 @@ def access_policy(settings: Settings) -> AccessPolicy:
         secret,
     )
     return AccessPolicy(secret, required=True)
+
+
+def socket_options(settings: Settings) -> dict[str, Any]:
+    """The WebSocket options of the HTTP server the service runs in (uvicorn's keywords).
+
+    The largest frame: the input socket checks its own, smaller cap, the 3D views' relay
+    theirs. No permessage-deflate: the views' messages are already zstd-compressed by
+    viser, and deflating megabytes of meshes again would run on the event loop that
+    receives the joystick.
+    """
+    return {
+        "ws_max_size": max(settings.ws_max_message_bytes, views.VIEW_MAX_MESSAGE_BYTES),
+        "ws_per_message_deflate": False,
+    }
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
