@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import glob
 import logging
+import math
 import os
 import struct
 import subprocess
@@ -118,16 +119,21 @@ class _StallingClock(RealTimeClock):
     def __init__(self, period_s: float, at: int, stall_s: float, how: str) -> None:
         super().__init__()
         self.period_s, self.at, self.stall_s, self.how = period_s, at, stall_s, how
+        #: The stall's own thread CPU time over its wall time (s/s), once it has run.
+        self.stall_cpu_share = math.nan
 
     def sleep_until(self, deadline: float) -> None:
         super().sleep_until(deadline)
         if round(deadline / self.period_s) == self.at:
+            wall0, cpu0 = time.perf_counter(), time.thread_time()
             if self.how == "sleep":  # off the CPU, as when the OS or the hypervisor holds it
                 time.sleep(self.stall_s)
             else:  # on it, as in a long garbage collection
                 end = time.thread_time() + self.stall_s
                 while time.thread_time() < end:
                     pass
+            wall, cpu = time.perf_counter() - wall0, time.thread_time() - cpu0
+            self.stall_cpu_share = cpu / wall
 
 
 @pytest.mark.parametrize("how", ["sleep", "spin"])
@@ -143,5 +149,11 @@ def test_a_missed_tick_says_whether_its_thread_was_waiting_or_busy(twin_robot, h
     assert stats.missed_ticks == stats.missed_ticks_busy + stats.missed_ticks_waiting
     if how == "sleep":
         assert stats.missed_ticks_waiting >= 9
-    else:
-        assert stats.missed_ticks_busy >= 9
+    elif clock.stall_cpu_share >= 0.6:
+        # The spin held the CPU: busy (the loop calls a thread that ran under half of the
+        # time since its last tick waiting). On a loaded machine the OS can take the CPU
+        # from the spinning thread for most of the stall, and then waiting is the answer;
+        # near one half, the ticks around the stall decide, and either answer is right.
+        assert stats.missed_ticks_busy >= 9, clock.stall_cpu_share
+    elif clock.stall_cpu_share < 0.4:
+        assert stats.missed_ticks_waiting >= 9, clock.stall_cpu_share

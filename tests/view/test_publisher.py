@@ -154,7 +154,8 @@ def test_frame_from_twin_with_and_without_a_sample(twin: Twin) -> None:
 @pytest.mark.slow
 def test_bench_view_reports_loop_and_frame_figures() -> None:
     figures = bench_view(0.6, baseline_s=0.3)
-    assert figures["mode"] == "process" and figures["publish_every"] == 8
+    # Two frames per view update: 500 Hz / (2 x 60 Hz), rounded down.
+    assert figures["mode"] == "process" and figures["publish_every"] == 4
     assert figures["loop_alone_ticks"] > 50 and figures["loop_view_ticks"] > 150
     for phase in ("alone", "view"):
         assert 0 <= figures[f"loop_{phase}_late_ms_p50"] <= figures[f"loop_{phase}_late_ms_p99"]
