@@ -114,7 +114,7 @@ def max_bodies(timestep: float = 0.002) -> int:
 
 
 def publish_every_for(loop_rate_hz: float, view_rate_hz: float) -> int:
-    """Ticks between published frames: about two frames per view update (8 at 500/30 Hz)."""
+    """Ticks between published frames: about two frames per view update (4 at 500/60 Hz)."""
     return max(1, int(loop_rate_hz // (2.0 * view_rate_hz)))
 
 
