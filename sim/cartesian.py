@@ -75,8 +75,13 @@ Pushed out of the box, ``p_ref`` stays where it was and the hold pulls the TCP b
 free space ``p_ref`` tracks the arm to a fraction of a millimetre and the hold does
 nothing.
 
-The controller allocates its work arrays once; a step costs about 25 us (about
-21 us for the earlier position-target servo).
+The step's numerics are compiled (numba, cached beside the module): two kernels
+around MuJoCo's ``mj_jacSite`` and ``mj_mulM``, with the state in float64 arrays
+allocated once, so a step is four native calls instead of some sixty small numpy
+and MuJoCo calls on 3- to 7-vectors. A step costs about 11-14 us of CPU, a ninth
+of the numpy form's 120-130 us measured beside it on the same loaded machine. The
+first step of a process loads the compiled kernels (about 1.5 CPU s, 5 s when the
+cache must be built).
 """
 
 from __future__ import annotations
@@ -87,6 +92,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import mujoco
+import numba
 import numpy as np
 import numpy.typing as npt
 
@@ -147,6 +153,391 @@ class ControllerConfig:
     workspace_hi_m: tuple[float, float, float] | None = None
 
 
+# -- the compiled step ----------------------------------------------------------------
+# The numerics of a step run in two compiled kernels around MuJoCo's own calls
+# (``mj_jacSite`` before the first, ``mj_mulM`` between them): a step is then four
+# native calls instead of some sixty small numpy and MuJoCo calls on 3- to 7-vectors.
+# Their state lives in flat float64 arrays (the controller's public arrays are views
+# into them); the index constants below name the slots.
+
+# _par: the tuning, fixed at construction.
+_P_CAP = 0  # (7,) joint speed caps, rad/s
+_P_LO = 7  # (7,) lower joint limit + margin, rad
+_P_HI = 14  # (7,) upper joint limit - margin, rad
+_P_LIMITED = 21  # (7,) 1.0 where the joint has limits
+_P_CV = 28  # (7,) servo coefficients c_v, c_err, c_merr (see the module docstring)
+_P_CERR = 35
+_P_CMERR = 42
+_P_BOX_LO = 49  # (3,) the workspace box, m
+_P_BOX_HI = 52
+_P_KPOS = 55
+_P_RPOS = 56
+_P_HOLD2 = 57
+_P_KROT = 58
+_P_LAMBDA2 = 59
+_P_MANIP = 60
+_P_SING = 61
+_P_KNULL = 62
+_P_VNOM = 63
+_P_ACCEL = 64
+_P_INV_ZONE = 65
+_P_INV_HOLD = 66
+_P_INV_TAU = 67
+_P_WINDUP = 68
+_P_SIZE = 69
+
+# _st: the state carried from step to step, and what a step reports.
+_S_QREF = 0  # (7,) q_ref
+_S_QDOT = 7  # (7,) qdot
+_S_VMODEL = 14  # (7,) the arm's expected joint velocity under the command alone
+_S_QREST = 21  # (7,) q_rest
+_S_QUAT = 28  # (4,) quat_ref
+_S_PREF = 32  # (3,) p_ref
+_S_VCMD = 35  # (3,) v_commanded
+_S_UTCP = 38  # (3,) the TCP command after the acceleration limit
+_S_VTCP = 41  # (3,) the TCP's expected velocity under it alone
+_S_SCALE = 44  # last_scale
+_S_MANIP = 45  # last_manipulability
+_S_SIZE = 46
+
+# _wk: work values passed from the first kernel to the second.
+_W_A = 0  # (36,) J J^T + lambda^2 I, then its Cholesky factor (lower triangle)
+_W_E = 36  # (6,) the task-space error
+_W_Y = 42  # (6,) (J J^T + lambda^2 I)^-1 e
+_W_QD = 48  # (7,) the joint velocity before the limits
+_W_DQREF = 55  # (7,) q_ref - q
+_W_P = 62  # (3,) the measured TCP position
+_W_SIZE = 65
+
+
+@numba.njit(cache=True, nogil=True)
+def _limit_scale(par: FloatArray, qd: FloatArray, o: int, st: FloatArray, scale: float) -> float:
+    """Shrink ``scale`` so each joint's speed ``qd[o + i]`` into its limit obeys the ramp."""
+    inv_zone = par[_P_INV_ZONE]
+    for i in range(7):
+        if par[_P_LIMITED + i] == 0.0:
+            continue
+        x = qd[o + i]
+        if x > 0.0:
+            room = par[_P_HI + i] - st[_S_QREF + i]
+        elif x < 0.0:
+            room = st[_S_QREF + i] - par[_P_LO + i]
+            x = -x
+        else:
+            continue
+        allowed = par[_P_CAP + i] * min(1.0, max(0.0, room * inv_zone))
+        if x * scale > allowed:
+            scale = allowed / x
+    return scale
+
+
+@numba.njit(cache=True, nogil=True)
+def _chol_factor(a: FloatArray) -> None:
+    """In-place Cholesky factor L (lower triangle, L L^T = A) of the 6x6 ``a[0:36]``."""
+    for j in range(6):
+        t = a[7 * j]
+        for k in range(j):
+            t -= a[6 * j + k] * a[6 * j + k]
+        t = max(t, 0.0)
+        d = math.sqrt(t)
+        a[7 * j] = d
+        inv = 1.0 / d
+        for i in range(j + 1, 6):
+            s = a[6 * i + j]
+            for k in range(j):
+                s -= a[6 * i + k] * a[6 * j + k]
+            a[6 * i + j] = s * inv
+
+
+@numba.njit(cache=True, nogil=True)
+def _fill_jjt(a: FloatArray, jac: FloatArray, diag: float) -> None:
+    """``a[0:36]`` = J J^T + diag * I for the arm's 6x7 Jacobian ``jac[:, :7]``."""
+    for i in range(6):
+        for j in range(i + 1):
+            s = 0.0
+            for k in range(7):
+                s += jac[i, k] * jac[j, k]
+            a[6 * i + j] = s
+            a[6 * j + i] = s
+        a[7 * i] += diag
+
+
+@numba.njit(cache=True, nogil=True)
+def _step_to_error(
+    par: FloatArray,
+    st: FloatArray,
+    wk: FloatArray,
+    qm: FloatArray,
+    vm: FloatArray,
+    xmat: FloatArray,
+    xpos: FloatArray,
+    jac: FloatArray,
+    v_ee: FloatArray,
+    err: FloatArray,
+    dt: float,
+) -> None:
+    """First half of a step: everything up to the servo's velocity error ``err[:7]``.
+
+    Updates qdot, last_scale, last_manipulability and the TCP command in ``st``.
+    """
+    # Orientation error, base frame: rotation vector of quat_ref * conj(quat).
+    m0, m1, m2, m3, m4, m5, m6, m7, m8 = (
+        xmat[0],
+        xmat[1],
+        xmat[2],
+        xmat[3],
+        xmat[4],
+        xmat[5],
+        xmat[6],
+        xmat[7],
+        xmat[8],
+    )
+    if m0 + m4 + m8 > 0.0:
+        qw = 0.5 * math.sqrt(1.0 + m0 + m4 + m8)
+        qx = 0.25 * (m7 - m5) / qw
+        qy = 0.25 * (m2 - m6) / qw
+        qz = 0.25 * (m3 - m1) / qw
+    elif m0 > m4 and m0 > m8:
+        qx = 0.5 * math.sqrt(1.0 + m0 - m4 - m8)
+        qw = 0.25 * (m7 - m5) / qx
+        qy = 0.25 * (m1 + m3) / qx
+        qz = 0.25 * (m2 + m6) / qx
+    elif m4 > m8:
+        qy = 0.5 * math.sqrt(1.0 - m0 + m4 - m8)
+        qw = 0.25 * (m2 - m6) / qy
+        qx = 0.25 * (m1 + m3) / qy
+        qz = 0.25 * (m5 + m7) / qy
+    else:
+        qz = 0.5 * math.sqrt(1.0 - m0 - m4 + m8)
+        qw = 0.25 * (m3 - m1) / qz
+        qx = 0.25 * (m2 + m6) / qz
+        qy = 0.25 * (m5 + m7) / qz
+    n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    qw, qx, qy, qz = qw / n, -qx / n, -qy / n, -qz / n  # the conjugate, normalised
+    rw, rx, ry, rz = st[_S_QUAT], st[_S_QUAT + 1], st[_S_QUAT + 2], st[_S_QUAT + 3]
+    ew = rw * qw - rx * qx - ry * qy - rz * qz
+    ex = rw * qx + rx * qw + ry * qz - rz * qy
+    ey = rw * qy - rx * qz + ry * qw + rz * qx
+    ez = rw * qz + rx * qy - ry * qx + rz * qw
+    sin_half = math.sqrt(ex * ex + ey * ey + ez * ez)
+    if sin_half < 1e-15:
+        ax, ay, az = 1.0, 0.0, 0.0
+    else:
+        ax, ay, az = ex / sin_half, ey / sin_half, ez / sin_half
+    angle = 2.0 * math.atan2(sin_half, ew)
+    if angle > math.pi:  # the shorter way round
+        angle -= 2.0 * math.pi
+    k_rot = par[_P_KROT]
+    wk[_W_E + 3] = ax * angle * k_rot
+    wk[_W_E + 4] = ay * angle * k_rot
+    wk[_W_E + 5] = az * angle * k_rot
+
+    # The Cartesian hold (see the module docstring): w = k_pos (p_ref - p), capped at
+    # c = max(|v|, hold_speed_m_s), has priority; the command is scaled by s_v in [0, 1]
+    # so that |s_v v + w| <= c; a blocked axis's command is dropped.
+    px, py, pz = xpos[0], xpos[1], xpos[2]
+    wk[_W_P], wk[_W_P + 1], wk[_W_P + 2] = px, py, pz
+    kp_ = par[_P_KPOS]
+    wx = kp_ * (st[_S_PREF] - px)
+    wy = kp_ * (st[_S_PREF + 1] - py)
+    wz = kp_ * (st[_S_PREF + 2] - pz)
+    vx, vy, vz = v_ee[0], v_ee[1], v_ee[2]
+    speed = math.sqrt(vx * vx + vy * vy + vz * vz)
+    c2 = max(speed * speed, par[_P_HOLD2])
+    kr = 0.999 * kp_ * par[_P_RPOS]
+    if kr > 0.0:
+        if (vx > 0.0 and wx >= kr) or (vx < 0.0 and wx <= -kr):
+            vx = 0.0
+        if (vy > 0.0 and wy >= kr) or (vy < 0.0 and wy <= -kr):
+            vy = 0.0
+        if (vz > 0.0 and wz >= kr) or (vz < 0.0 and wz <= -kr):
+            vz = 0.0
+    ww = wx * wx + wy * wy + wz * wz
+    if ww > c2:
+        f = math.sqrt(c2 / ww)
+        wx, wy, wz, ww = wx * f, wy * f, wz * f, c2
+    s_v = 1.0
+    uu = vx * vx + vy * vy + vz * vz
+    if uu > 0.0:
+        uw = vx * wx + vy * wy + vz * wz
+        if uu + 2.0 * uw + ww > c2:  # the largest s_v in [0, 1] that fits
+            s_v = (-uw + math.sqrt(max(0.0, uw * uw - uu * (ww - c2)))) / uu
+            s_v = min(1.0, max(0.0, s_v))
+    vx, vy, vz = s_v * vx, s_v * vy, s_v * vz
+    wk[_W_E] = vx + wx
+    wk[_W_E + 1] = vy + wy
+    wk[_W_E + 2] = vz + wz
+
+    # A = J J^T + lambda^2 I, Cholesky-factored; more damping near singularities.
+    a = wk[_W_A : _W_A + 36]
+    lambda2 = par[_P_LAMBDA2]
+    _fill_jjt(a, jac, lambda2)
+    _chol_factor(a)
+    w = a[0] * a[7] * a[14] * a[21] * a[28] * a[35]
+    st[_S_MANIP] = w
+    threshold = par[_P_MANIP]
+    if w < threshold:
+        blend = 1.0 - w / threshold
+        sd = par[_P_SING] * blend
+        _fill_jjt(a, jac, lambda2 + sd * sd)
+        _chol_factor(a)
+
+    # Null-space posture term, proportional to the commanded speed.
+    k_null = par[_P_KNULL] * min(1.0, speed / par[_P_VNOM])
+    qd = wk[_W_QD : _W_QD + 7]
+    e = wk[_W_E : _W_E + 6]
+    if k_null > 0.0:
+        for i in range(7):
+            qd[i] = (st[_S_QREST + i] - st[_S_QREF + i]) * k_null  # qn, for now
+        for r in range(6):
+            s = 0.0
+            for k in range(7):
+                s += jac[r, k] * qd[k]
+            e[r] -= s
+    # y = A^-1 e by the factor: L y' = e, then L^T y = y'.
+    y = wk[_W_Y : _W_Y + 6]
+    for i in range(6):
+        s = e[i]
+        for k in range(i):
+            s -= a[6 * i + k] * y[k]
+        y[i] = s / a[7 * i]
+    for i in range(5, -1, -1):
+        s = y[i]
+        for k in range(i + 1, 6):
+            s -= a[6 * k + i] * y[k]
+        y[i] = s / a[7 * i]
+    for k in range(7):
+        s = 0.0
+        for r in range(6):
+            s += jac[r, k] * y[r]
+        qd[k] = s + qd[k] if k_null > 0.0 else s
+
+    # Uniform scale for the speed caps and the joint-limit ramps, then the
+    # acceleration limit.
+    scale = 1.0
+    for i in range(7):
+        x = qd[i]
+        cap = par[_P_CAP + i]
+        if x * scale > cap:
+            scale = cap / x
+        elif -x * scale > cap:
+            scale = -cap / x
+    scale = _limit_scale(par, qd, 0, st, scale)
+    dv_max = 0.0
+    for i in range(7):
+        dv_max = max(dv_max, abs(scale * qd[i] - st[_S_QDOT + i]))
+    a_acc = 1.0
+    dv_allowed = par[_P_ACCEL] * dt
+    if dv_max > dv_allowed:
+        a_acc = dv_allowed / dv_max
+    # qdot <- qprev + a * (scale * qdot - qprev)
+    sa = scale * a_acc
+    b = 1.0 - a_acc
+    for i in range(7):
+        st[_S_QDOT + i] = st[_S_QDOT + i] * b + qd[i] * sa
+    if a_acc < 1.0:  # the blend may ask slightly more of a limit than the ramp allows
+        s2 = _limit_scale(par, st, _S_QDOT, st, 1.0)
+        if s2 < 1.0:
+            for i in range(7):
+                st[_S_QDOT + i] *= s2
+            scale *= s2
+    st[_S_SCALE] = scale
+    # The TCP command after the acceleration limit (the same blend as qdot's).
+    sa = scale * a_acc
+    st[_S_UTCP] = b * st[_S_UTCP] + sa * vx
+    st[_S_UTCP + 1] = b * st[_S_UTCP + 1] + sa * vy
+    st[_S_UTCP + 2] = b * st[_S_UTCP + 2] + sa * vz
+
+    # The servo's correction towards the held target, scaled by s_corr so the TCP
+    # speed of qdot + s_corr * corr is at most that of qdot (or hold_speed_m_s).
+    dq_ref = wk[_W_DQREF : _W_DQREF + 7]
+    for i in range(7):
+        dq_ref[i] = st[_S_QREF + i] - qm[i]
+    ih = par[_P_INV_HOLD]
+    ux = uy = uz = 0.0
+    wx = wy = wz = 0.0
+    for k in range(7):
+        qk = st[_S_QDOT + k]
+        dk = dq_ref[k]
+        ux += jac[0, k] * qk
+        uy += jac[1, k] * qk
+        uz += jac[2, k] * qk
+        wx += jac[0, k] * dk
+        wy += jac[1, k] * dk
+        wz += jac[2, k] * dk
+    wx, wy, wz = wx * ih, wy * ih, wz * ih
+    ww = wx * wx + wy * wy + wz * wz
+    s_corr = 1.0
+    if ww > 0.0:
+        uu = ux * ux + uy * uy + uz * uz
+        uw = ux * wx + uy * wy + uz * wz
+        c2 = max(uu, par[_P_HOLD2])
+        if uu + 2.0 * uw + ww > c2:  # s = 1 too fast: the largest s in [0, 1] that fits
+            s_corr = (-uw + math.sqrt(max(0.0, uw * uw - ww * (uu - c2)))) / ww
+            s_corr = min(1.0, max(0.0, s_corr))
+    # The velocity error qc - v of the servo, qc = qdot + s_corr * corr.
+    g = s_corr * ih
+    for i in range(7):
+        x = st[_S_QDOT + i] - vm[i]
+        if s_corr > 0.0:
+            x += dq_ref[i] * g
+        err[i] = x
+
+
+@numba.njit(cache=True, nogil=True)
+def _step_from_force(
+    par: FloatArray,
+    st: FloatArray,
+    wk: FloatArray,
+    qm: FloatArray,
+    vm: FloatArray,
+    ctrl: FloatArray,
+    err: FloatArray,
+    merr: FloatArray,
+    v_ee: FloatArray,
+    dt: float,
+) -> None:
+    """Second half of a step, given ``merr`` = M err: ctrl, q_ref, p_ref, v_commanded."""
+    # ctrl = q + c_v v + c_err (qc - v) + c_merr M (qc - v)
+    for i in range(7):
+        ctrl[i] = (
+            par[_P_CMERR + i] * merr[i] + par[_P_CERR + i] * err[i] + par[_P_CV + i] * vm[i]
+        ) + qm[i]
+    # The held target follows the arm's expected motion under the command alone and
+    # stays within windup_rad of the measured joints.
+    k = dt * par[_P_INV_TAU]
+    w = par[_P_WINDUP]
+    for i in range(7):
+        vmod = st[_S_VMODEL + i] * (1.0 - k) + st[_S_QDOT + i] * k
+        st[_S_VMODEL + i] = vmod
+        d = wk[_W_DQREF + i] + vmod * dt
+        d = max(d, -w)
+        d = min(d, w)
+        st[_S_QREF + i] = qm[i] + d
+    # The held TCP reference: the TCP's expected motion under the command alone, within
+    # position_windup_m of the measured TCP on each axis and inside the box.
+    r = par[_P_RPOS]
+    for i in range(3):
+        u = st[_S_UTCP + i]
+        vt = st[_S_VTCP + i]
+        vt += k * (u - vt)
+        st[_S_VTCP + i] = vt
+        ref = st[_S_PREF + i]
+        meas = wk[_W_P + i]
+        x = ref + dt * vt
+        x = min(meas + r, max(meas - r, x))
+        # Not told outwards on this axis: the reference may not go further out of the
+        # box than it was (pushed out, the hold pulls the TCP back in).
+        if u <= 0.0:
+            x = min(x, max(par[_P_BOX_HI + i], ref))
+        if u >= 0.0:
+            x = max(x, min(par[_P_BOX_LO + i], ref))
+        st[_S_PREF + i] = x
+    scale = st[_S_SCALE]
+    for i in range(3):
+        st[_S_VCMD + i] = v_ee[i] * scale
+
+
 class CartesianVelocityController:
     """TCP linear-velocity controller for a 7-joint arm driven by position actuators.
 
@@ -155,7 +546,8 @@ class CartesianVelocityController:
     position actuators (same order, the model's first 7). State kept here: the joint
     targets ``q_ref`` (rad, (7,)), the last joint velocity command ``qdot``
     (rad/s, (7,)), the held TCP orientation ``quat_ref`` (w, x, y, z, base frame) and
-    the rest posture ``q_rest`` (rad, (7,)).
+    the rest posture ``q_rest`` (rad, (7,)). These arrays are the controller's own
+    state: write into them (``c.quat_ref[:] = ...``), do not rebind them.
     """
 
     def __init__(
@@ -186,30 +578,14 @@ class CartesianVelocityController:
             raise ValueError("the arm actuators must be position servos (kp > 0, kv >= 0)")
         if model.opt.integrator != mujoco.mjtIntegrator.mjINT_IMPLICITFAST:
             raise ValueError("the servo's force law assumes the implicitfast integrator")
-        tau = cfg.servo_time_constant_s
-        self._inv_tau = 1.0 / tau
-        # ctrl = q + c_v * v + c_err * (qc - v) + c_merr * (M (qc - v)), per joint.
-        self._c_v: FloatArray = kv / kp
-        self._c_err: FloatArray = kv * model.opt.timestep / (tau * kp)
-        self._c_merr: FloatArray = 1.0 / (tau * kp)
-        self._inv_hold = 1.0 / cfg.hold_time_constant_s
-        self._k_pos = float(cfg.position_gain_per_s)
-        self._r_pos = float(cfg.position_windup_m)
-        if not (self._k_pos >= 0.0 and self._r_pos >= 0.0):
+        k_pos = float(cfg.position_gain_per_s)
+        r_pos = float(cfg.position_windup_m)
+        if not (k_pos >= 0.0 and r_pos >= 0.0):
             raise ValueError("position_gain_per_s and position_windup_m must be >= 0")
         lo = cfg.workspace_lo_m or (-math.inf,) * 3
         hi = cfg.workspace_hi_m or (math.inf,) * 3
         if len(lo) != 3 or len(hi) != 3 or not all(a < b for a, b in zip(lo, hi, strict=True)):
             raise ValueError(f"workspace box must be 3 lo < hi values, got {lo}, {hi}")
-        self._box_lo = [float(v) for v in lo]
-        self._box_hi = [float(v) for v in hi]
-        #: Held TCP reference position (m, base frame, (3,)): see the module docstring.
-        self.p_ref: FloatArray = np.zeros(3)
-        #: The TCP velocity command after the acceleration limit (m/s, base frame, (3,))
-        #: and the TCP's expected velocity under it alone (first-order model, m/s).
-        self._u_tcp = [0.0, 0.0, 0.0]
-        self._v_tcp_model = [0.0, 0.0, 0.0]
-        self._hold_speed2 = cfg.hold_speed_m_s**2
 
         limited = model.jnt_limited[jids].astype(bool)
         #: Joint ranges of the model (rad, (7, 2)); +-inf for unlimited joints.
@@ -219,56 +595,81 @@ class CartesianVelocityController:
         #: Which arm joints have limits ((7,) bool).
         self.joint_limited: npt.NDArray[np.bool_] = limited
         margin = cfg.limit_margin_rad
-        self._limited_idx = [i for i in range(n) if limited[i]]
-        self._lo = [float(v) + margin for v in self.joint_range[:, 0]]
-        self._hi = [float(v) - margin for v in self.joint_range[:, 1]]
-        self._caps = [float(c) for c in cfg.speed_caps_rad_s]
-        self._max_cap = max(self._caps)
+        self._max_cap = max(float(c) for c in cfg.speed_caps_rad_s)
         self._inv_zone = 1.0 / cfg.limit_zone_rad
+
+        tau = cfg.servo_time_constant_s
+        par = np.zeros(_P_SIZE)
+        par[_P_CAP : _P_CAP + 7] = cfg.speed_caps_rad_s
+        # Unlimited joints get finite placeholders; the kernels skip them.
+        par[_P_LO : _P_LO + 7] = np.where(limited, self.joint_range[:, 0] + margin, 0.0)
+        par[_P_HI : _P_HI + 7] = np.where(limited, self.joint_range[:, 1] - margin, 0.0)
+        par[_P_LIMITED : _P_LIMITED + 7] = limited
+        # ctrl = q + c_v * v + c_err * (qc - v) + c_merr * (M (qc - v)), per joint.
+        par[_P_CV : _P_CV + 7] = kv / kp
+        par[_P_CERR : _P_CERR + 7] = kv * model.opt.timestep / (tau * kp)
+        par[_P_CMERR : _P_CMERR + 7] = 1.0 / (tau * kp)
+        par[_P_BOX_LO : _P_BOX_LO + 3] = lo
+        par[_P_BOX_HI : _P_BOX_HI + 3] = hi
+        par[_P_KPOS] = k_pos
+        par[_P_RPOS] = r_pos
+        par[_P_HOLD2] = cfg.hold_speed_m_s**2
+        par[_P_KROT] = cfg.rotation_gain_per_s
+        par[_P_LAMBDA2] = cfg.damping**2
+        par[_P_MANIP] = cfg.manipulability_threshold
+        par[_P_SING] = cfg.singular_damping
+        par[_P_KNULL] = cfg.nullspace_gain_per_s
+        par[_P_VNOM] = cfg.nominal_speed_m_s
+        par[_P_ACCEL] = cfg.accel_limit_rad_s2
+        par[_P_INV_ZONE] = self._inv_zone
+        par[_P_INV_HOLD] = 1.0 / cfg.hold_time_constant_s
+        par[_P_INV_TAU] = 1.0 / tau
+        par[_P_WINDUP] = cfg.windup_rad
+        self._par = par
+        self._st = st = np.zeros(_S_SIZE)
+        self._wk = np.zeros(_W_SIZE)
 
         self._jac = np.zeros((6, model.nv))
         self._jacp = self._jac[:3]
         self._jacr = self._jac[3:]
-        self._J = self._jac[:, :n]  # view: the arm's columns
-        self._Jp = self._jac[:3, :n]  # view: the arm's linear rows
         self._err_nv = np.zeros(model.nv)  # velocity error, zero beyond the arm's dofs
         self._Merr_nv = np.zeros(model.nv)
-        self._err = self._err_nv[:n]
-        self._Merr = self._Merr_nv[:n]
-        self._uw_in = np.zeros((2, n))
-        self._uw_in_t = self._uw_in.T
-        #: The arm's expected joint velocity under the command alone (rad/s, (7,)).
-        self._v_model = np.zeros(n)
         self._views_of: mujoco.MjData | None = None
-        self._view_tuple = (self._v_model,) * 4
-        self._qn = np.zeros(n)
-        self._A = np.zeros((6, 6))
-        self._A_diag = self._A.reshape(-1)[::7]  # view of the diagonal
-        self._lambda2 = cfg.damping**2
-        self._e = np.zeros(6)
-        self._e_lin = self._e[:3]
-        self._e_rot = self._e[3:]
-        self._y = np.zeros(6)
-        self._quat = np.zeros(4)
-        self._quat_neg = np.zeros(4)
-        self._quat_err = np.zeros(4)
-        self._rot_err = np.zeros(3)
-        self._tmp = np.zeros(n)
-        self.quat_ref: FloatArray = np.array([1.0, 0.0, 0.0, 0.0])
-        self.q_ref: FloatArray = np.zeros(n)
-        self.q_rest: FloatArray = np.zeros(n)
-        #: Joint velocity command of the last step after all limits (rad/s, (7,)); row 0 of
-        #: a (2, 7) buffer whose row 1 is q_ref - q, for one product with the Jacobian.
-        self.qdot: FloatArray = self._uw_in[0]
+        self._view_tuple = (self._err_nv,) * 5
+
+        #: Held TCP orientation (w, x, y, z, base frame, (4,)).
+        self.quat_ref: FloatArray = st[_S_QUAT : _S_QUAT + 4]
+        self.quat_ref[0] = 1.0
+        #: Held joint targets (rad, (7,)): see the module docstring.
+        self.q_ref: FloatArray = st[_S_QREF : _S_QREF + 7]
+        #: Null-space rest posture (rad, (7,)).
+        self.q_rest: FloatArray = st[_S_QREST : _S_QREST + 7]
+        #: Held TCP reference position (m, base frame, (3,)): see the module docstring.
+        self.p_ref: FloatArray = st[_S_PREF : _S_PREF + 3]
+        #: Joint velocity command of the last step after all limits (rad/s, (7,)).
+        self.qdot: FloatArray = st[_S_QDOT : _S_QDOT + 7]
+        #: The arm's expected joint velocity under the command alone (rad/s, (7,)).
+        self._v_model = st[_S_VMODEL : _S_VMODEL + 7]
+        #: The TCP velocity command after the acceleration limit (m/s, base frame, (3,))
+        #: and the TCP's expected velocity under it alone (first-order model, m/s).
+        self._u_tcp = st[_S_UTCP : _S_UTCP + 3]
+        self._v_tcp_model = st[_S_VTCP : _S_VTCP + 3]
         #: TCP velocity the last step commanded after the speed caps and limit ramps:
         #: ``last_scale * v_ee_base`` (m/s, base frame, (3,)); exactly zero for a zero
         #: command. (The acceleration limit smooths how the arm gets there; it is not
         #: counted as a change of the command.)
-        self.v_commanded: FloatArray = np.zeros(3)
-        #: Uniform scale the last step's speed caps / limit ramps applied (1 = none bound).
-        self.last_scale: float = 1.0
-        #: Manipulability sqrt(det(J J^T + lambda0^2 I)) at the last step.
-        self.last_manipulability: float = 0.0
+        self.v_commanded: FloatArray = st[_S_VCMD : _S_VCMD + 3]
+        st[_S_SCALE] = 1.0
+
+    @property
+    def last_scale(self) -> float:
+        """Uniform scale the last step's speed caps / limit ramps applied (1 = none bound)."""
+        return float(self._st[_S_SCALE])
+
+    @property
+    def last_manipulability(self) -> float:
+        """Manipulability sqrt(det(J J^T + lambda0^2 I)) at the last step."""
+        return float(self._st[_S_MANIP])
 
     def reset(self, data: mujoco.MjData, *, q_rest: FloatArray | None = None) -> None:
         """Hold the current pose: targets = measured joints, orientation ref = current TCP.
@@ -285,40 +686,26 @@ class CartesianVelocityController:
         self.p_ref[:] = data.site_xpos[self._site_id]
         # The TCP's current velocity (m/s, base frame): the hold's model starts from it.
         mujoco.mj_jacSite(self._model, data, self._jacp, self._jacr, self._site_id)
-        v_tcp = (self._Jp @ data.qvel[:7]).tolist()
-        self._u_tcp = [0.0, 0.0, 0.0]
-        self._v_tcp_model = v_tcp
+        self._u_tcp[:] = 0.0
+        self._v_tcp_model[:] = self._jac[:3, :7] @ data.qvel[:7]
         self.v_commanded[:] = 0.0
-        self.last_scale = 1.0
+        self._st[_S_SCALE] = 1.0
         data.ctrl[:7] = self.q_ref
 
-    def _views(self, data: mujoco.MjData) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-        """The arm's qpos, qvel, ctrl and the TCP's xmat in ``data`` (views, made once)."""
+    def _views(
+        self, data: mujoco.MjData
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+        """The arm's qpos, qvel, ctrl and the TCP's xmat, xpos in ``data`` (views, made once)."""
         if self._views_of is not data:
             self._view_tuple = (
                 data.qpos[:7],
                 data.qvel[:7],
                 data.ctrl[:7],
                 data.site_xmat[self._site_id],
+                data.site_xpos[self._site_id],
             )
             self._views_of = data
         return self._view_tuple
-
-    def _limit_scale(self, qd: list[float], ql: list[float], scale: float) -> float:
-        """Shrink ``scale`` so each joint's speed into its limit obeys the ramp."""
-        for i in self._limited_idx:
-            x = qd[i]
-            if x > 0.0:
-                room = self._hi[i] - ql[i]
-            elif x < 0.0:
-                room = ql[i] - self._lo[i]
-                x = -x
-            else:
-                continue
-            allowed = self._caps[i] * min(1.0, max(0.0, room * self._inv_zone))
-            if x * scale > allowed:
-                scale = allowed / x
-        return scale
 
     def step(
         self, model: mujoco.MjModel, data: mujoco.MjData, v_ee_base: FloatArray, dt: float
@@ -329,204 +716,15 @@ class CartesianVelocityController:
         and ``qdot`` and writes the arm's ``data.ctrl``. Returns ``v_commanded``
         (m/s, base frame, (3,); an internal buffer - copy it to keep it).
         """
-        cfg = self.config
         if dt * self._max_cap * self._inv_zone >= 1.0:
             raise ValueError(f"dt={dt} s is too long for the joint-limit ramp")
-        sid = self._site_id
-        # Orientation error, base frame: rotation vector of quat_ref * conj(quat).
-        qm, vm, ctrl, xmat = self._views(data)
-        mujoco.mju_mat2Quat(self._quat, xmat)
-        mujoco.mju_negQuat(self._quat_neg, self._quat)
-        mujoco.mju_mulQuat(self._quat_err, self.quat_ref, self._quat_neg)
-        mujoco.mju_quat2Vel(self._rot_err, self._quat_err, 1.0)
-        e = self._e
-        e_lin = self._e_lin
-        np.multiply(self._rot_err, cfg.rotation_gain_per_s, out=self._e_rot)
-        # The Cartesian hold: w = k_pos * (p_ref - p), capped at c = max(|v|,
-        # hold_speed_m_s), has priority; the command is scaled by s_v in [0, 1] so that
-        # |s_v v + w| <= c. An axis on which p_ref is at its windup bound in the
-        # command's direction is blocked (pressed on the table): its command is dropped
-        # and only the hold presses, so pushing into an obstacle cannot build a force
-        # that the contact turns into motion along other axes.
-        px, py, pz = data.site_xpos[sid].tolist()
-        pr = self.p_ref
-        rx, ry, rz = pr.tolist()
-        kp_ = self._k_pos
-        wx, wy, wz = kp_ * (rx - px), kp_ * (ry - py), kp_ * (rz - pz)
-        vx, vy, vz = (float(c) for c in v_ee_base)
-        speed = math.sqrt(vx * vx + vy * vy + vz * vz)
-        c2 = max(speed * speed, self._hold_speed2)
-        kr = 0.999 * kp_ * self._r_pos
-        if kr > 0.0:
-            if (vx > 0.0 and wx >= kr) or (vx < 0.0 and wx <= -kr):
-                vx = 0.0
-            if (vy > 0.0 and wy >= kr) or (vy < 0.0 and wy <= -kr):
-                vy = 0.0
-            if (vz > 0.0 and wz >= kr) or (vz < 0.0 and wz <= -kr):
-                vz = 0.0
-        ww = wx * wx + wy * wy + wz * wz
-        if ww > c2:
-            f = math.sqrt(c2 / ww)
-            wx, wy, wz, ww = wx * f, wy * f, wz * f, c2
-        s_v = 1.0
-        uu = vx * vx + vy * vy + vz * vz
-        if uu > 0.0:
-            uw = vx * wx + vy * wy + vz * wz
-            if uu + 2.0 * uw + ww > c2:  # the largest s_v in [0, 1] that fits
-                s_v = (-uw + math.sqrt(max(0.0, uw * uw - uu * (ww - c2)))) / uu
-                s_v = min(1.0, max(0.0, s_v))
-        vx, vy, vz = s_v * vx, s_v * vy, s_v * vz
-        e_lin[0] = vx + wx
-        e_lin[1] = vy + wy
-        e_lin[2] = vz + wz
-
-        # A = J J^T + lambda^2 I, Cholesky-factored in place; more damping near singularities.
-        mujoco.mj_jacSite(model, data, self._jacp, self._jacr, sid)
-        J = self._J
-        A = self._A
-        np.matmul(J, J.T, out=A)
-        A_diag = self._A_diag
-        A_diag += self._lambda2
-        mujoco.mju_cholFactor(A, 0.0)
-        d = A_diag.tolist()
-        w = d[0] * d[1] * d[2] * d[3] * d[4] * d[5]
-        self.last_manipulability = w
-        if w < cfg.manipulability_threshold:
-            blend = 1.0 - w / cfg.manipulability_threshold
-            np.matmul(J, J.T, out=A)
-            A_diag += self._lambda2 + (cfg.singular_damping * blend) ** 2
-            mujoco.mju_cholFactor(A, 0.0)
-
-        # Null-space posture term, proportional to the commanded speed.
-        k_null = cfg.nullspace_gain_per_s * min(1.0, speed / cfg.nominal_speed_m_s)
-        if k_null > 0.0:
-            qn = self._qn
-            np.subtract(self.q_rest, self.q_ref, out=qn)
-            qn *= k_null
-            e -= J @ qn
-            mujoco.mju_cholSolve(self._y, A, e)
-            qdot = J.T @ self._y
-            qdot += qn
-        else:
-            mujoco.mju_cholSolve(self._y, A, e)
-            qdot = J.T @ self._y
-
-        # Uniform scale for the speed caps and the joint-limit ramps, then the
-        # acceleration limit (plain floats: for 7 numbers several times faster than numpy).
-        q = self.q_ref
-        qd = qdot.tolist()
-        ql = q.tolist()
-        scale = 1.0
-        for cap, x in zip(self._caps, qd, strict=True):
-            if x * scale > cap:
-                scale = cap / x
-            elif -x * scale > cap:
-                scale = -cap / x
-        scale = self._limit_scale(qd, ql, scale)
-        qprev = self.qdot.tolist()
-        dv_max = 0.0
-        for x, xp in zip(qd, qprev, strict=True):
-            dv_max = max(dv_max, abs(scale * x - xp))
-        a = 1.0
-        if dv_max > cfg.accel_limit_rad_s2 * dt:
-            a = cfg.accel_limit_rad_s2 * dt / dv_max
-        # qdot <- qprev + a * (scale * qdot - qprev)
-        qdot *= scale * a
-        prev = self.qdot
-        prev *= 1.0 - a
-        prev += qdot
-        if a < 1.0:  # the blend may ask slightly more of a limit than the ramp allows
-            s2 = self._limit_scale(prev.tolist(), ql, 1.0)
-            if s2 < 1.0:
-                prev *= s2
-                scale *= s2
-        self.last_scale = scale
-        qdot = prev  # == self.qdot, the command of this step
-        # The TCP command after the acceleration limit (the same blend as qdot's).
-        u = self._u_tcp
-        sa = scale * a
-        b = 1.0 - a
-        u[0], u[1], u[2] = b * u[0] + sa * vx, b * u[1] + sa * vy, b * u[2] + sa * vz
-
-        # The servo. Correction towards the held target q_ref (where the arm should be if
-        # nothing but the command acted on it): corr = (q_ref - q) / T_hold, scaled by
-        # s_corr so the TCP speed of qdot + s_corr * corr is at most that of qdot (or
-        # hold_speed_m_s when slower): a disturbance is undone, never by a burst above
-        # the commanded speed.
-        dq_ref = self._uw_in[1]  # row 0 is qdot
-        np.subtract(q, qm, out=dq_ref)
-        ih = self._inv_hold
-        ux, wx, uy, wy, uz, wz = (self._Jp @ self._uw_in_t).ravel().tolist()
-        wx, wy, wz = wx * ih, wy * ih, wz * ih
-        ww = wx * wx + wy * wy + wz * wz
-        s_corr = 1.0
-        if ww > 0.0:
-            uu = ux * ux + uy * uy + uz * uz
-            uw = ux * wx + uy * wy + uz * wz
-            c2 = max(uu, self._hold_speed2)
-            if uu + 2.0 * uw + ww > c2:  # s = 1 too fast: the largest s in [0, 1] that fits
-                s_corr = (-uw + math.sqrt(max(0.0, uw * uw - ww * (uu - c2)))) / ww
-                s_corr = min(1.0, max(0.0, s_corr))
-        # Joint force for a uniform first-order response dv/dt = (qc - v) / tau with
-        # qc = qdot + s_corr * corr (mass matrix M; the actuators' damping kv is taken
-        # implicitly, as the integrator does), written as the position actuators' ctrl:
-        # f = kp (ctrl - q) - kv v = (M + dt kv) (qc - v) / tau, so
-        # ctrl = q + c_v v + c_err (qc - v) + c_merr M (qc - v).
-        err = self._err
-        tmp = self._tmp
-        np.subtract(qdot, vm, out=err)
-        if s_corr > 0.0:
-            np.multiply(dq_ref, s_corr * ih, out=tmp)
-            err += tmp
-        mujoco.mj_mulM(model, data, self._Merr_nv, self._err_nv)
-        np.multiply(self._c_merr, self._Merr, out=ctrl)
-        np.multiply(self._c_err, err, out=tmp)
-        ctrl += tmp
-        np.multiply(self._c_v, vm, out=tmp)
-        ctrl += tmp
-        ctrl += qm
-
-        # The held target follows the arm's expected motion under the command alone
-        # (v_model: the same first-order response) and stays within windup_rad of the
-        # measured joints: when the arm is blocked (pressed on the table), the target
-        # stays with it and nothing winds up. Within the ramp a step covers at most
-        # dt * cap / zone (< 2 % at 2 ms) of the room left, so the target does not pass
-        # lo/hi through the command.
-        k = dt * self._inv_tau
-        vmod = self._v_model
-        vmod *= 1.0 - k
-        np.multiply(qdot, k, out=tmp)
-        vmod += tmp
-        np.multiply(vmod, dt, out=tmp)
-        dq_ref += tmp
-        w = cfg.windup_rad
-        np.maximum(dq_ref, -w, out=dq_ref)
-        np.minimum(dq_ref, w, out=dq_ref)
-        np.add(qm, dq_ref, out=q)
-
-        # The held TCP reference follows the TCP's expected motion under the command
-        # alone (the same first-order response), stays within position_windup_m of the
-        # measured TCP on each axis (Cartesian anti-windup: blocked, the arm is not
-        # pressed harder and harder) and inside the box: pushed out of it, the hold
-        # pulls the TCP back in.
-        vt = self._v_tcp_model
-        lo, hi, r = self._box_lo, self._box_hi, self._r_pos
-        ref = [rx, ry, rz]
-        meas = (px, py, pz)
-        for i in range(3):
-            vt[i] += k * (u[i] - vt[i])
-            x = ref[i] + dt * vt[i]
-            x = min(meas[i] + r, max(meas[i] - r, x))
-            # Not told outwards on this axis: the reference may not go further out of
-            # the box than it was (pushed out, the hold pulls the TCP back in; a TCP
-            # told to leave the box, as the loop never does, still can).
-            if u[i] <= 0.0:
-                x = min(x, max(hi[i], ref[i]))
-            if u[i] >= 0.0:
-                x = max(x, min(lo[i], ref[i]))
-            ref[i] = x
-        pr[0], pr[1], pr[2] = ref
-        np.multiply(v_ee_base, scale, out=self.v_commanded)
+        v = np.asarray(v_ee_base, dtype=np.float64)
+        qm, vm, ctrl, xmat, xpos = self._views(data)
+        mujoco.mj_jacSite(model, data, self._jacp, self._jacr, self._site_id)
+        par, st, wk, err = self._par, self._st, self._wk, self._err_nv
+        _step_to_error(par, st, wk, qm, vm, xmat, xpos, self._jac, v, err, dt)
+        mujoco.mj_mulM(model, data, self._Merr_nv, err)
+        _step_from_force(par, st, wk, qm, vm, ctrl, err, self._Merr_nv, v, dt)
         return self.v_commanded
 
 
