@@ -538,6 +538,31 @@ def _step_from_force(
         st[_S_VCMD + i] = v_ee[i] * scale
 
 
+_kernels_loaded = False
+
+
+def _load_kernels() -> None:
+    """Compile (or load from the cache) both kernels for the types a step passes them.
+
+    Done once per process when the first controller is made, so that its cost (about
+    1.5 CPU s from the cache) falls on the set-up and not on a control tick.
+    """
+    global _kernels_loaded  # noqa: PLW0603
+    if _kernels_loaded:
+        return
+    par = np.zeros(_P_SIZE)
+    par[_P_VNOM] = par[_P_INV_ZONE] = par[_P_INV_HOLD] = par[_P_INV_TAU] = 1.0
+    st = np.zeros(_S_SIZE)
+    st[_S_QUAT] = 1.0
+    wk = np.zeros(_W_SIZE)
+    jac = np.zeros((6, 7))
+    jac[:, :6] = np.eye(6)
+    x7, v3, xmat = np.zeros(7), np.zeros(3), np.eye(3).reshape(-1)
+    _step_to_error(par, st, wk, x7, x7, xmat, v3, jac, v3, np.zeros(7), 0.002)
+    _step_from_force(par, st, wk, x7, x7, np.zeros(7), x7, x7, v3, 0.002)
+    _kernels_loaded = True
+
+
 class CartesianVelocityController:
     """TCP linear-velocity controller for a 7-joint arm driven by position actuators.
 
@@ -660,6 +685,7 @@ class CartesianVelocityController:
         #: counted as a change of the command.)
         self.v_commanded: FloatArray = st[_S_VCMD : _S_VCMD + 3]
         st[_S_SCALE] = 1.0
+        _load_kernels()
 
     @property
     def last_scale(self) -> float:
