@@ -39,6 +39,7 @@ GRIPPER_OPEN_CTRL = 0.0
 GRIPPER_CLOSED_CTRL = 255.0
 #: Finger pad collision boxes: half thickness (m), to turn pad centres into faces.
 _PAD_HALF_THICKNESS_M = 0.004
+_OBJ_SITE = mujoco.mjtObj.mjOBJ_SITE
 
 
 @dataclass(frozen=True)
@@ -99,7 +100,10 @@ class _Scene:
     arm_qvel: FloatArray
     left_pad_xpos: FloatArray
     right_pad_xpos: FloatArray
+    object_xpos: FloatArray
+    object_xquat: FloatArray
     tcp_vel6: FloatArray  # work buffer of mj_objectVelocity: (angular, linear)
+    tcp_vel_lin: FloatArray  # view of its linear part
 
 
 def _make_scene(model: mujoco.MjModel, controller_config: ControllerConfig) -> _Scene:
@@ -120,6 +124,7 @@ def _make_scene(model: mujoco.MjModel, controller_config: ControllerConfig) -> _
     site_id = int(model.site(scene.TCP_SITE).id)
     left_pad1 = int(model.geom(scene.LEFT_PAD_GEOMS[0]).id)
     right_pad1 = int(model.geom(scene.RIGHT_PAD_GEOMS[0]).id)
+    vel6 = np.zeros(6)
     return _Scene(
         model=model,
         data=data,
@@ -141,7 +146,10 @@ def _make_scene(model: mujoco.MjModel, controller_config: ControllerConfig) -> _
         arm_qvel=data.qvel[:7],
         left_pad_xpos=data.geom_xpos[left_pad1],
         right_pad_xpos=data.geom_xpos[right_pad1],
-        tcp_vel6=np.zeros(6),
+        object_xpos=data.xpos[obj],
+        object_xquat=data.xquat[obj],
+        tcp_vel6=vel6,
+        tcp_vel_lin=vel6[3:],
     )
 
 
@@ -281,16 +289,18 @@ class Twin:
         accessors, at a third of their combined cost.
         """
         s = self._s
+        d = s.data
         quat = np.empty(4)
         mujoco.mju_mat2Quat(quat, s.tcp_xmat)
+        mujoco.mj_objectVelocity(s.model, d, _OBJ_SITE, s.site_id, s.tcp_vel6, 0)
         return (
-            float(s.data.time),
+            float(d.time),
             s.tcp_xpos.copy(),
             quat,
             s.arm_qpos.copy(),
             s.arm_qvel.copy(),
             self.gripper_opening(),
-            self.tcp_velocity(),
+            s.tcp_vel_lin.copy(),
         )
 
     def tcp_velocity(self) -> FloatArray:
@@ -300,9 +310,8 @@ class Twin:
         Gen3 reports as its measured tool twist), at the current state.
         """
         s = self._s
-        v6 = s.tcp_vel6
-        mujoco.mj_objectVelocity(s.model, s.data, mujoco.mjtObj.mjOBJ_SITE, s.site_id, v6, 0)
-        return v6[3:].copy()
+        mujoco.mj_objectVelocity(s.model, s.data, _OBJ_SITE, s.site_id, s.tcp_vel6, 0)
+        return s.tcp_vel_lin.copy()
 
     def tcp_rotation(self) -> FloatArray:
         """TCP orientation as a rotation matrix (base frame, (3, 3), columns = TCP axes); a copy."""
@@ -331,11 +340,11 @@ class Twin:
 
     def object_position(self) -> FloatArray:
         """Centre of the task's graspable object (m, base frame, (3,)); a copy."""
-        return self._s.data.xpos[self._s.object_body].copy()
+        return self._s.object_xpos.copy()
 
     def object_quaternion(self) -> FloatArray:
         """Orientation of the task's object (w, x, y, z; base frame, (4,)); a copy."""
-        return self._s.data.xquat[self._s.object_body].copy()
+        return self._s.object_xquat.copy()
 
     @property
     def grasp_phase(self) -> GraspPhase:
