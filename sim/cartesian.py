@@ -78,10 +78,10 @@ nothing.
 The step's numerics are compiled (numba, cached beside the module): two kernels
 around MuJoCo's ``mj_jacSite`` and ``mj_mulM``, with the state in float64 arrays
 allocated once, so a step is four native calls instead of some sixty small numpy
-and MuJoCo calls on 3- to 7-vectors. A step costs about 11-14 us of CPU, a ninth
-of the numpy form's 120-130 us measured beside it on the same loaded machine. The
-first step of a process loads the compiled kernels (about 1.5 CPU s, 5 s when the
-cache must be built).
+and MuJoCo calls on 3- to 7-vectors. A step costs about 5-6 us of CPU, a tenth of
+the numpy form's 58 us measured beside it in the same run. The first controller
+made in a process loads the compiled kernels (about 1.5 CPU s; 5 s when the cache
+must be built).
 """
 
 from __future__ import annotations
@@ -210,7 +210,7 @@ _W_P = 62  # (3,) the measured TCP position
 _W_SIZE = 65
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True)
 def _limit_scale(par: FloatArray, qd: FloatArray, o: int, st: FloatArray, scale: float) -> float:
     """Shrink ``scale`` so each joint's speed ``qd[o + i]`` into its limit obeys the ramp."""
     inv_zone = par[_P_INV_ZONE]
@@ -231,7 +231,7 @@ def _limit_scale(par: FloatArray, qd: FloatArray, o: int, st: FloatArray, scale:
     return scale
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True)
 def _chol_factor(a: FloatArray) -> None:
     """In-place Cholesky factor L (lower triangle, L L^T = A) of the 6x6 ``a[0:36]``."""
     for j in range(6):
@@ -249,7 +249,7 @@ def _chol_factor(a: FloatArray) -> None:
             a[6 * i + j] = s * inv
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True)
 def _fill_jjt(a: FloatArray, jac: FloatArray, diag: float) -> None:
     """``a[0:36]`` = J J^T + diag * I for the arm's 6x7 Jacobian ``jac[:, :7]``."""
     for i in range(6):
@@ -262,7 +262,7 @@ def _fill_jjt(a: FloatArray, jac: FloatArray, diag: float) -> None:
         a[7 * i] += diag
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True)
 def _step_to_error(
     par: FloatArray,
     st: FloatArray,
@@ -484,7 +484,7 @@ def _step_to_error(
         err[i] = x
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True)
 def _step_from_force(
     par: FloatArray,
     st: FloatArray,
@@ -659,8 +659,10 @@ class CartesianVelocityController:
         self._jacr = self._jac[3:]
         self._err_nv = np.zeros(model.nv)  # velocity error, zero beyond the arm's dofs
         self._Merr_nv = np.zeros(model.nv)
-        self._views_of: mujoco.MjData | None = None
-        self._view_tuple = (self._err_nv,) * 5
+        self._kernel_args = (self._par, st, self._wk, self._jac, self._err_nv, self._Merr_nv)
+        self._bound_to: mujoco.MjData | None = None
+        self._bound = (self._err_nv,) * 5
+        self._checked_dt = math.nan
 
         #: Held TCP orientation (w, x, y, z, base frame, (4,)).
         self.quat_ref: FloatArray = st[_S_QUAT : _S_QUAT + 4]
@@ -718,20 +720,17 @@ class CartesianVelocityController:
         self._st[_S_SCALE] = 1.0
         data.ctrl[:7] = self.q_ref
 
-    def _views(
-        self, data: mujoco.MjData
-    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
-        """The arm's qpos, qvel, ctrl and the TCP's xmat, xpos in ``data`` (views, made once)."""
-        if self._views_of is not data:
-            self._view_tuple = (
-                data.qpos[:7],
-                data.qvel[:7],
-                data.ctrl[:7],
-                data.site_xmat[self._site_id],
-                data.site_xpos[self._site_id],
-            )
-            self._views_of = data
-        return self._view_tuple
+    def _bind(self, data: mujoco.MjData) -> None:
+        """Make the views into ``data`` a step passes on (once per ``data``)."""
+        sid = self._site_id
+        self._bound = (
+            data.qpos[:7],
+            data.qvel[:7],
+            data.ctrl[:7],
+            data.site_xmat[sid],
+            data.site_xpos[sid],
+        )
+        self._bound_to = data
 
     def step(
         self, model: mujoco.MjModel, data: mujoco.MjData, v_ee_base: FloatArray, dt: float
@@ -742,15 +741,20 @@ class CartesianVelocityController:
         and ``qdot`` and writes the arm's ``data.ctrl``. Returns ``v_commanded``
         (m/s, base frame, (3,); an internal buffer - copy it to keep it).
         """
-        if dt * self._max_cap * self._inv_zone >= 1.0:
-            raise ValueError(f"dt={dt} s is too long for the joint-limit ramp")
-        v = np.asarray(v_ee_base, dtype=np.float64)
-        qm, vm, ctrl, xmat, xpos = self._views(data)
+        if dt != self._checked_dt:
+            if dt * self._max_cap * self._inv_zone >= 1.0:
+                raise ValueError(f"dt={dt} s is too long for the joint-limit ramp")
+            self._checked_dt = dt
+        # One array type for the kernels (a list or a strided view would compile anew).
+        v = np.ascontiguousarray(v_ee_base, dtype=np.float64)
+        if data is not self._bound_to:
+            self._bind(data)
+        qm, vm, ctrl, xmat, xpos = self._bound
+        par, st, wk, jac, err, merr = self._kernel_args
         mujoco.mj_jacSite(model, data, self._jacp, self._jacr, self._site_id)
-        par, st, wk, err = self._par, self._st, self._wk, self._err_nv
-        _step_to_error(par, st, wk, qm, vm, xmat, xpos, self._jac, v, err, dt)
-        mujoco.mj_mulM(model, data, self._Merr_nv, err)
-        _step_from_force(par, st, wk, qm, vm, ctrl, err, self._Merr_nv, v, dt)
+        _step_to_error(par, st, wk, qm, vm, xmat, xpos, jac, v, err, dt)
+        mujoco.mj_mulM(model, data, merr, err)
+        _step_from_force(par, st, wk, qm, vm, ctrl, err, merr, v, dt)
         return self.v_commanded
 
 

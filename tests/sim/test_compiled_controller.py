@@ -19,7 +19,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from sim import scene, tasks
+from sim import cartesian, scene, tasks
 from sim.cartesian import CartesianVelocityController
 from sim.twin import Twin
 from tests.sim.reference_cartesian import ReferenceCartesianController
@@ -220,3 +220,6 @@ def test_a_view_or_list_command_matches_an_array_command(twin: Twin) -> None:
     twin.reset("cylinder", "far")
     got = c.step(m, twin.data, [0.03, -0.02, 0.01], DT).copy()
     np.testing.assert_array_equal(got, want)
+    # ... through the one compiled version of each kernel (none compiled at a tick)
+    assert len(cartesian._step_to_error.signatures) == 1
+    assert len(cartesian._step_from_force.signatures) == 1
