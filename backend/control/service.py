@@ -400,9 +400,12 @@ class ControlService:
         return future
 
     def _apply_intents(self, t: float) -> None:
-        while True:
+        intents = self._intents
+        # Nearly every tick has none: empty() costs a sixth of a raised and caught Empty.
+        # This thread is the only consumer, so a non-empty queue stays non-empty here.
+        while not intents.empty():
             try:
-                intent, future = self._intents.get_nowait()
+                intent, future = intents.get_nowait()
             except queue.Empty:
                 return
             if not future.set_running_or_notify_cancel():
