@@ -18,6 +18,8 @@ COPY frontend ./frontend
 COPY migrations ./migrations
 COPY alembic.ini ./
 RUN uv sync --locked --no-dev
+# The IK step's compiled kernels (numba), cached in the image: no compile at the first start.
+RUN uv run --no-dev python -c "from sim.cartesian import load_kernels; load_kernels()"
 
 VOLUME ["/data"]
 # The 3D views listen on the container's loopback; the service relays them on 8000.

@@ -32,12 +32,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from backend.bench import bench_loop, bench_sim, human_report
-from backend.control.loop import LoopConfig, RealTimeClock
-from backend.control.scripted_trial import run_scripted_trial
-from backend.inputs.scripted import DialPolicy, ParticipantProfile
 from backend.robots.base import RobotError
-from backend.robots.twin import TwinRobot
 from backend.study.plan import MAX_SEED, Plan, PlanError, check_seed, draw_plan
 from sim.errors import SimError
 from sim.tasks import TASK_NAMES
@@ -59,12 +54,16 @@ def _positive(kind: type[float] | type[int]) -> Callable[[str], float | int]:
 
 
 def _emit(figures: dict[str, Any], title: str, as_json: bool) -> None:
+    from backend.bench import human_report  # noqa: PLC0415
+
     human_report(title, figures, print)
     if as_json:
         print(json.dumps(figures, allow_nan=True))
 
 
 def _cmd_bench_loop(args: argparse.Namespace) -> int:
+    from backend.bench import bench_loop  # noqa: PLC0415
+
     print(f"running the {args.rate:g} Hz real-time loop for {args.seconds:g} s ...", flush=True)
     figures = bench_loop(
         seconds=args.seconds,
@@ -77,6 +76,8 @@ def _cmd_bench_loop(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench_sim(args: argparse.Namespace) -> int:
+    from backend.bench import bench_sim  # noqa: PLC0415
+
     figures = bench_sim(task=args.task, goal=args.goal, seed=args.seed, alpha=args.alpha)
     _emit(figures, "bench sim", args.json)
     return 0
@@ -106,6 +107,11 @@ def _cmd_bench_limits(args: argparse.Namespace) -> int:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
+    from backend.control.loop import LoopConfig, RealTimeClock  # noqa: PLC0415
+    from backend.control.scripted_trial import run_scripted_trial  # noqa: PLC0415
+    from backend.inputs.scripted import DialPolicy, ParticipantProfile  # noqa: PLC0415
+    from backend.robots.twin import TwinRobot  # noqa: PLC0415
+
     robot = TwinRobot()
     robot.connect()
     try:
@@ -194,6 +200,8 @@ def _cmd_simulate_cohort(args: argparse.Namespace) -> int:
     if tty:
         print(file=sys.stderr)
     figures = result.to_json()
+    from backend.bench import human_report  # noqa: PLC0415
+
     human_report(
         "simulate cohort",
         {

@@ -88,13 +88,44 @@ from __future__ import annotations
 
 import logging
 import math
+import os
+import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
-import mujoco
-import numba
-import numpy as np
-import numpy.typing as npt
+
+def _numba_cache_dir() -> str | None:
+    """Where the compiled kernels are cached when neither numba's own places can be written.
+
+    numba caches beside this module (``sim/__pycache__``) or in the user's cache folder and
+    refuses to import the kernels when it can write to neither (a read-only install with no
+    writable home). Then a folder in the temporary directory is used (``NUMBA_CACHE_DIR``,
+    which a deployment may also set itself); ``None`` when numba's own places will do.
+    """
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        return None
+    here = Path(__file__).resolve().parent
+    pycache = here / "__pycache__"
+    if os.access(pycache if pycache.is_dir() else here, os.W_OK):
+        return None
+    home_cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    probe = home_cache
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    if os.access(probe, os.W_OK):
+        return None
+    user = os.getuid() if hasattr(os, "getuid") else os.getpid()
+    return str(Path(tempfile.gettempdir()) / f"soalab-numba-cache-{user}")
+
+
+if (_cache_dir := _numba_cache_dir()) is not None:
+    os.environ["NUMBA_CACHE_DIR"] = _cache_dir
+
+import mujoco  # noqa: E402
+import numba  # noqa: E402
+import numpy as np  # noqa: E402
+import numpy.typing as npt  # noqa: E402
 
 _log = logging.getLogger(__name__)
 
@@ -541,7 +572,7 @@ def _step_from_force(
 _kernels_loaded = False
 
 
-def _load_kernels() -> None:
+def load_kernels() -> None:
     """Compile (or load from the cache) both kernels for the types a step passes them.
 
     Done once per process when the first controller is made, so that its cost (about
@@ -687,7 +718,7 @@ class CartesianVelocityController:
         #: counted as a change of the command.)
         self.v_commanded: FloatArray = st[_S_VCMD : _S_VCMD + 3]
         st[_S_SCALE] = 1.0
-        _load_kernels()
+        load_kernels()
 
     @property
     def last_scale(self) -> float:
