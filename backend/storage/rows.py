@@ -74,11 +74,20 @@ def _finite_or_none(x: float) -> float | None:
     return x if math.isfinite(x) else None
 
 
-def sample_row(trial_id: int, s: Sample) -> tuple[Any, ...]:
+#: How ``sample_row`` writes the flag columns: as bools (any driver), or as the integers 0
+#: and 1 (SQLite stores a bool as that integer anyway, but its Python driver binds a bool
+#: through its adapter lookup, an int directly: the 8 flags of a row cost about 5 us more).
+BOOL_FLAGS: tuple[Any, Any] = (False, True)
+INT_FLAGS: tuple[Any, Any] = (0, 1)
+
+
+def sample_row(trial_id: int, s: Sample, flags: tuple[Any, Any] = BOOL_FLAGS) -> tuple[Any, ...]:
     """The ``samples`` row of ``s`` in ``SAMPLE_COLUMNS`` order (NaN and ±inf as None).
 
     ``theta_d`` NaN (undefined angle) and ``input_age`` inf (no input) are the
     expected non-finite values; any other non-finite float also becomes None.
+    The flag columns are ``flags[0]`` (false) or ``flags[1]`` (true): ``BOOL_FLAGS``,
+    or ``INT_FLAGS`` for SQLite.
     """
     t = float(s.t)
     alpha = float(s.alpha)
@@ -106,7 +115,7 @@ def sample_row(trial_id: int, s: Sample) -> tuple[Any, ...]:
         jx,
         jy,
         jt,
-        bool(s.grasp_button),
+        flags[bool(s.grasp_button)],
         age if math.isfinite(age) else None,
         *s.a_user.tolist(),
         *s.a_robot.tolist(),
@@ -119,15 +128,15 @@ def sample_row(trial_id: int, s: Sample) -> tuple[Any, ...]:
         *s.dq.tolist(),
         float(s.gripper_opening),
         str(s.grasp_phase),
-        bool(s.stale_input),
-        bool(s.speed_limited),
-        bool(s.workspace_limited),
-        bool(s.goal_limited),
-        bool(s.estop),
-        bool(s.before_start),
+        flags[bool(s.stale_input)],
+        flags[bool(s.speed_limited)],
+        flags[bool(s.workspace_limited)],
+        flags[bool(s.goal_limited)],
+        flags[bool(s.estop)],
+        flags[bool(s.before_start)],
         *s.v_measured.tolist(),
         alpha_used,
-        bool(s.alpha_capped),
+        flags[bool(s.alpha_capped)],
         *posterior,
         *(None,) * (_N_GOALS - len(posterior)),
         goal_inferred,

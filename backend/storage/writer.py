@@ -50,7 +50,7 @@ from sqlalchemy.exc import DataError, DBAPIError, IntegrityError, StatementError
 
 from backend.control.sample import Sample
 from backend.storage.models import SAMPLE_COLUMNS, Event, SampleRow
-from backend.storage.rows import sample_row
+from backend.storage.rows import BOOL_FLAGS, INT_FLAGS, sample_row
 from backend.vocabulary import EventKind, checked
 
 log = logging.getLogger(__name__)
@@ -159,6 +159,8 @@ class SampleWriter:
         if insert_method == "copy" and engine.dialect.name != "postgresql":
             raise ValueError("insert_method='copy' needs PostgreSQL")
         self.insert_method: InsertMethod = insert_method
+        # SQLite binds the integers 0/1 faster than bools and stores the same; others: bools.
+        self._flags = INT_FLAGS if engine.dialect.name == "sqlite" else BOOL_FLAGS
         self._queue: deque[Any] = deque()
         self._wake = threading.Event()
         self._give_up = threading.Event()
@@ -353,10 +355,11 @@ class SampleWriter:
         rows: list[tuple[Any, ...]] = []
         events: list[dict[str, Any]] = []
         markers: list[threading.Event] = []
+        flags = self._flags
         for item in items:
             if type(item) is tuple:
                 try:
-                    rows.append(sample_row(item[0], item[1]))
+                    rows.append(sample_row(item[0], item[1], flags))
                 except Exception as exc:
                     self._rejected += 1
                     log.error("rejected a malformed sample of trial %s: %r", item[0], exc)

@@ -82,6 +82,47 @@ def test_samples_in_equal_samples_out_exactly(engine):
         assert got["goal_inferred"] == (None if s.goal_inferred is None else s.goal_inferred + 1)
 
 
+_FLAG_COLUMNS = (
+    "grasp_button",
+    "stale_input",
+    "speed_limited",
+    "workspace_limited",
+    "goal_limited",
+    "estop",
+    "before_start",
+    "alpha_capped",
+)
+
+
+def test_flags_are_stored_as_the_database_stores_a_bool(engine):
+    """SQLite gets the flags as 0/1 (faster to bind): stored exactly as bools were."""
+    trial_id = new_trial(engine)
+    on = make_sample(0, grasp_button=True, stale_input=True, speed_limited=True)
+    on.workspace_limited = on.goal_limited = on.estop = on.before_start = True
+    on.alpha_capped = True
+    off = make_sample(1)
+    with SampleWriter(engine) as writer:
+        rec = writer.recorder_for(trial_id)
+        rec.append(on)
+        rec.append(off)
+    cols = ", ".join(_FLAG_COLUMNS)
+    with engine.connect() as conn:
+        if engine.dialect.name == "sqlite":
+            typed = ", ".join(f"typeof({c}), {c}" for c in _FLAG_COLUMNS)
+            got = conn.exec_driver_sql(
+                f"SELECT {typed} FROM samples WHERE trial_id = ? ORDER BY tick", (trial_id,)
+            ).all()
+            assert [tuple(r) for r in got] == [("integer", 1) * 8, ("integer", 0) * 8]
+        raw = conn.exec_driver_sql(
+            f"SELECT {cols} FROM samples WHERE trial_id = {int(trial_id)} ORDER BY tick"
+        ).all()
+        assert [tuple(bool(v) for v in r) for r in raw] == [(True,) * 8, (False,) * 8]
+    rows = _stored(engine, trial_id)
+    for row, want in zip(rows, (True, False), strict=True):
+        got_row = dict(zip(SAMPLE_COLUMNS, row, strict=True))
+        assert all(got_row[c] is want for c in _FLAG_COLUMNS)
+
+
 def test_any_other_non_finite_float_is_stored_as_null(engine):
     trial_id = new_trial(engine)
     bad = make_sample(
