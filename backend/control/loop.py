@@ -59,6 +59,7 @@ from backend.inputs.state import InputSource, InputState, input_problem
 from backend.robots.base import Robot
 from backend.stats import percentiles
 from backend.storage.recorder import Recorder
+from sim.grasp_phase import GraspPhase
 from sim.tasks import APPROACH_DISTANCE_M, LIFT_HEIGHT_M, WORKSPACE_MAX, WORKSPACE_MIN
 
 log = logging.getLogger(__name__)
@@ -67,6 +68,8 @@ FloatArray = npt.NDArray[np.float64]
 _ZERO3 = np.zeros(3)
 _ZERO3.flags.writeable = False
 _ZERO_VEC: Vec3 = (0.0, 0.0, 0.0)
+#: Each grasp phase's plain string (an enum's ``.value`` is a descriptor call, at 500 Hz).
+_PHASE_VALUE: dict[GraspPhase, str] = {phase: phase.value for phase in GraspPhase}
 
 
 class Clock(Protocol):
@@ -310,6 +313,7 @@ class ControlLoop:
         # a_user of the newest input: the stick changes at the input's rate (a browser
         # page sends at its frame rate), not at every tick.
         self._a_user: Vec3 = _ZERO_VEC
+        self._a_user_arr: FloatArray = _ZERO3
         self._a_user_input: InputState | None = None
         self._a_user_config: LoopConfig | None = None
         # The newest input object found valid: a source's input is checked once, when new.
@@ -446,12 +450,16 @@ class ControlLoop:
             p_tcp = _ZERO_VEC
         p_goal = self._p_goal3
         if inp is None:
-            a_user = _ZERO_VEC
+            a_user, a_user_arr = _ZERO_VEC, _ZERO3
         elif inp is self._a_user_input and cfg is self._a_user_config:
-            a_user = self._a_user  # the same input as the last tick's: inputs are immutable
+            # The same input as the last tick's (inputs are immutable): the same command.
+            a_user, a_user_arr = self._a_user, self._a_user_arr
         else:
             a_user = joystick_to_velocity3(inp, cfg.v_max, cfg.deadzone)
+            a_user_arr = np.array(a_user)
+            a_user_arr.flags.writeable = False  # shared by the samples of this input
             self._a_user, self._a_user_input, self._a_user_config = a_user, inp, cfg
+            self._a_user_arr = a_user_arr
         grasping = state.grasp_phase.running
         halted = self.halted
         holding = self.before_start
@@ -525,7 +533,7 @@ class ControlLoop:
             joy_twist=0.0 if inp is None else inp.twist,
             grasp_button=grasp_down,
             input_age=input_age,
-            a_user=np.array(a_user),
+            a_user=a_user_arr,
             a_robot=np.array(a_robot),
             a_out=a_out_arr,
             v_sent=v_sent,
@@ -536,7 +544,7 @@ class ControlLoop:
             q=state.q,
             dq=state.dq,
             gripper_opening=state.gripper_opening,
-            grasp_phase=state.grasp_phase.value,
+            grasp_phase=_PHASE_VALUE[state.grasp_phase],
             stale_input=stale,
             speed_limited=speed_limited,
             workspace_limited=workspace_limited,
@@ -608,6 +616,12 @@ class ControlLoop:
         # Wall and thread CPU time at the last tick start: when a tick is late and the
         # thread ran for less than half the time since then, it was waiting, not computing.
         wall_prev, cpu_prev = time.perf_counter(), time.thread_time()
+        # A simulated clock jumps to each deadline: it is late only when moved past one from
+        # outside, and its ticks need no wall and CPU reading (the thread's CPU time is a
+        # system call, about a microsecond, every tick). Then the CPU and wall time are those
+        # since the last reading (the run's start, or the last late tick).
+        every_tick = not isinstance(clock, SimulatedClock)
+        wall, cpu = wall_prev, cpu_prev
         try:
             while not self._stop.is_set():
                 if max_ticks is not None and stats.ticks >= max_ticks:
@@ -617,9 +631,12 @@ class ControlLoop:
                 deadline = start + n * period
                 clock.sleep_until(deadline)
                 t = clock.now()
-                wall, cpu = time.perf_counter(), time.thread_time()
+                if every_tick:
+                    wall, cpu = time.perf_counter(), time.thread_time()
                 late = t - deadline
                 if late >= period:
+                    if not every_tick:
+                        wall, cpu = time.perf_counter(), time.thread_time()
                     skipped = int(min(late // period, n_window - n))
                     stats.missed_ticks += skipped
                     ran_s, span_s = cpu - cpu_prev, wall - wall_prev
@@ -644,7 +661,7 @@ class ControlLoop:
                 stats.tick_starts.append(t)
                 stats.lateness.append(late)
                 stats.compute_ns.append(self.timing.total_ns)
-                wall_prev, cpu_prev = wall, cpu
+                wall_prev, cpu_prev = wall, cpu  # unchanged between a simulated clock's readings
                 n += 1
                 if until is not None and until(sample):
                     break
