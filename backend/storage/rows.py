@@ -67,6 +67,7 @@ assert SAMPLE_COLUMNS[_ASSIST_FIRST:] == (
 )
 #: Goal inference's posterior columns (one per candidate, NULL beyond the trial's count).
 _N_GOALS = 3
+_NO_POSTERIOR = (None,) * _N_GOALS
 assert _VEC.stop == SAMPLE_COLUMNS.index("theta_d")
 
 
@@ -95,7 +96,7 @@ def sample_row(trial_id: int, s: Sample, flags: tuple[Any, Any] = BOOL_FLAGS) ->
     theta = float(s.theta_d)
     age = float(s.input_age)
     alpha_used = alpha if s.alpha_used is None else float(s.alpha_used)
-    posterior = [float(p) for p in s.goal_posterior]
+    posterior = list(map(float, s.goal_posterior))  # (no comprehension's frame per row)
     if len(posterior) > _N_GOALS:
         raise ValueError(
             f"sample {s.tick} has a posterior over {len(posterior)} goals; at most {_N_GOALS}"
@@ -138,7 +139,7 @@ def sample_row(trial_id: int, s: Sample, flags: tuple[Any, Any] = BOOL_FLAGS) ->
         alpha_used,
         flags[bool(s.alpha_capped)],
         *posterior,
-        *(None,) * (_N_GOALS - len(posterior)),
+        *_NO_POSTERIOR[len(posterior) :],
         goal_inferred,
         *object_pose,
     )
