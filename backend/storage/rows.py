@@ -67,6 +67,7 @@ assert SAMPLE_COLUMNS[_ASSIST_FIRST:] == (
 )
 #: Goal inference's posterior columns (one per candidate, NULL beyond the trial's count).
 _N_GOALS = 3
+_NO_POSTERIOR = (None,) * _N_GOALS
 assert _VEC.stop == SAMPLE_COLUMNS.index("theta_d")
 
 
@@ -74,11 +75,20 @@ def _finite_or_none(x: float) -> float | None:
     return x if math.isfinite(x) else None
 
 
-def sample_row(trial_id: int, s: Sample) -> tuple[Any, ...]:
+#: How ``sample_row`` writes the flag columns: as bools (any driver), or as the integers 0
+#: and 1 (SQLite stores a bool as that integer anyway, but its Python driver binds a bool
+#: through its adapter lookup, an int directly: the 8 flags of a row cost about 5 us more).
+BOOL_FLAGS: tuple[Any, Any] = (False, True)
+INT_FLAGS: tuple[Any, Any] = (0, 1)
+
+
+def sample_row(trial_id: int, s: Sample, flags: tuple[Any, Any] = BOOL_FLAGS) -> tuple[Any, ...]:
     """The ``samples`` row of ``s`` in ``SAMPLE_COLUMNS`` order (NaN and ±inf as None).
 
     ``theta_d`` NaN (undefined angle) and ``input_age`` inf (no input) are the
     expected non-finite values; any other non-finite float also becomes None.
+    The flag columns are ``flags[0]`` (false) or ``flags[1]`` (true): ``BOOL_FLAGS``,
+    or ``INT_FLAGS`` for SQLite.
     """
     t = float(s.t)
     alpha = float(s.alpha)
@@ -86,7 +96,7 @@ def sample_row(trial_id: int, s: Sample) -> tuple[Any, ...]:
     theta = float(s.theta_d)
     age = float(s.input_age)
     alpha_used = alpha if s.alpha_used is None else float(s.alpha_used)
-    posterior = [float(p) for p in s.goal_posterior]
+    posterior = list(map(float, s.goal_posterior))  # (no comprehension's frame per row)
     if len(posterior) > _N_GOALS:
         raise ValueError(
             f"sample {s.tick} has a posterior over {len(posterior)} goals; at most {_N_GOALS}"
@@ -106,7 +116,7 @@ def sample_row(trial_id: int, s: Sample) -> tuple[Any, ...]:
         jx,
         jy,
         jt,
-        bool(s.grasp_button),
+        flags[bool(s.grasp_button)],
         age if math.isfinite(age) else None,
         *s.a_user.tolist(),
         *s.a_robot.tolist(),
@@ -119,17 +129,17 @@ def sample_row(trial_id: int, s: Sample) -> tuple[Any, ...]:
         *s.dq.tolist(),
         float(s.gripper_opening),
         str(s.grasp_phase),
-        bool(s.stale_input),
-        bool(s.speed_limited),
-        bool(s.workspace_limited),
-        bool(s.goal_limited),
-        bool(s.estop),
-        bool(s.before_start),
+        flags[bool(s.stale_input)],
+        flags[bool(s.speed_limited)],
+        flags[bool(s.workspace_limited)],
+        flags[bool(s.goal_limited)],
+        flags[bool(s.estop)],
+        flags[bool(s.before_start)],
         *s.v_measured.tolist(),
         alpha_used,
-        bool(s.alpha_capped),
+        flags[bool(s.alpha_capped)],
         *posterior,
-        *(None,) * (_N_GOALS - len(posterior)),
+        *_NO_POSTERIOR[len(posterior) :],
         goal_inferred,
         *object_pose,
     )
