@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -22,11 +23,14 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any
 
 import httpx
 
 from backend.chromium import find_chromium
+
+if TYPE_CHECKING:
+    from playwright.sync_api import Page
 
 #: Flags for headless Chromium here; swiftshader gives viser's WebGL a software renderer.
 CHROMIUM_ARGS = [
@@ -167,9 +171,24 @@ def start_server(
 
 
 def bench_serve(
-    seconds: float = 30.0, *, progress: Callable[[str], None] | None = None
+    seconds: float = 30.0,
+    *,
+    progress: Callable[[str], None] | None = None,
+    stress: bool = False,
+    export_samples: int = 10_000_000,
 ) -> dict[str, Any]:
-    """Run one recorded trial for ``seconds`` with the panel and the participant display open."""
+    """Run one recorded trial for ``seconds`` with the panel and the participant display open.
+
+    With ``stress`` two trials run on the same service, one after the other: one
+    as without it, then one while the web side is under ``WebStress``'s load (80
+    MB bodies, the export of a database holding ``export_samples`` samples, 20
+    polling pages, a fuzzer). The database is seeded before the service starts, by
+    bulk-inserting synthetic sample rows (``backend.storage.bench.make_sample_db``)
+    into the bench's own temporary data folder. Returns ``{"unstressed": ...,
+    "stressed": ...}``, each holding what a run without ``stress`` returns.
+    Every run carries ``machine_baseline``: the wake-up misses a probe of its
+    own (``cyclictest`` where installed) saw on the machine in the same window.
+    """
     from playwright.sync_api import sync_playwright  # noqa: PLC0415 (a dev dependency)
 
     say = progress or (lambda _msg: None)
@@ -177,8 +196,18 @@ def bench_serve(
     if chromium is None:
         raise RuntimeError("Chromium is not installed: apt-get install -y chromium")
     root = Path(tempfile.mkdtemp(prefix="soalab-bench-serve-"))
+    data_dir = root / "data"
+    seeded: int | None = None
+    if stress:
+        from backend.storage.bench import make_sample_db  # noqa: PLC0415
+
+        data_dir.mkdir(parents=True)
+        say(f"seeding the database with {export_samples:,} synthetic samples")
+        seed_s = make_sample_db(data_dir / "soalab.db", export_samples)
+        seeded = export_samples
+        say(f"seeded in {seed_s:.0f} s")
     say(f"starting soalab serve (data in {root})")
-    server = start_server(root / "data", root / "server.log")
+    server = start_server(data_dir, root / "server.log")
     try:
         with sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=chromium, args=CHROMIUM_ARGS)
@@ -192,39 +221,106 @@ def bench_serve(
             display.goto(f"http://127.0.0.1:{server.viser_port}/")
             display.get_by_test_id("alpha-percent").wait_for(timeout=30_000)
             panel.bring_to_front()
-            with server.api() as api:
-                trial = api.post("/api/trials", json={"task": "cylinder", "goal": "far"})
-                trial.raise_for_status()
-                trial_id = trial.json()["id"]
-                time.sleep(2.0)  # start-up and the trial's scene reset stay out of the window
-                api.post("/api/loop-stats/reset").raise_for_status()
-                say(f"trial {trial_id} running for {seconds:g} s, driven from the panel")
-                t0 = time.monotonic()
-                time.sleep(seconds)
-                stats = api.get("/api/loop-stats").json()
-                elapsed = time.monotonic() - t0
-                live = api.get("/api/state").json()
-                api.post("/api/trials/current/stop", json={"status": "ok"}).raise_for_status()
-                for _ in range(100):
-                    row = api.get(f"/api/trials/{trial_id}").json()
-                    if row["status"] != "running":
-                        break
-                    time.sleep(0.1)
-                sent = panel.evaluate("window.soaDriver.sent")
+            if not stress:
+                figures = _one_trial(server, panel, seconds, say, stressed=False)
+            else:
+                figures = {
+                    "unstressed": _one_trial(server, panel, seconds, say, stressed=False),
+                    "stressed": _one_trial(server, panel, seconds, say, stressed=True),
+                }
+                figures["stressed"]["stress"]["database_samples"] = seeded
             browser.close()
-        return {
-            "seconds": elapsed,
-            "loop": stats["loop"],
-            "view": stats["view"],
-            "writer": stats["writer"],
-            "trial": {
-                "id": trial_id,
-                "samples_stored": row["samples_count"],
-                "status": row["status"],
-            },
-            "panel_inputs_sent": sent,
-            "state_at_end": {"input_age_s": live.get("input_age_s"), "loop_hz": live["loop_hz"]},
-        }
+        return figures
     finally:
         code = server.stop()
         say(f"server stopped with status {code}")
+        shutil.rmtree(root, ignore_errors=True)
+
+
+def _one_trial(
+    server: ServerProcess,
+    panel: Page,
+    seconds: float,
+    say: Callable[[str], None],
+    *,
+    stressed: bool,
+) -> dict[str, Any]:
+    """One recorded trial for ``seconds`` (under ``WebStress`` when ``stressed``); figures."""
+    from backend.bench_stress import MachineBaseline, WebStress  # noqa: PLC0415
+
+    with server.api() as api:
+        sent_before = panel.evaluate("window.soaDriver.sent")
+        # The moving dial is rarely at its start position: the bench is not about that check.
+        trial = api.post(
+            "/api/trials", json={"task": "cylinder", "goal": "far", "override_dial": True}
+        )
+        trial.raise_for_status()
+        trial_id = trial.json()["id"]
+        time.sleep(2.0)  # start-up and the trial's scene reset stay out of the window
+        load = WebStress(server.base_url) if stressed else contextlib.nullcontext()
+        with load:
+            if stressed:
+                time.sleep(1.0)  # every part of the load under way before the window opens
+            api.post("/api/loop-stats/reset").raise_for_status()
+            baseline = MachineBaseline(seconds).start()
+            what = "under the web side's load" if stressed else "without load"
+            say(f"trial {trial_id} running for {seconds:g} s {what}, driven from the panel")
+            t0 = time.monotonic()
+            time.sleep(seconds)
+            stats = api.get("/api/loop-stats", timeout=60.0).json()
+            elapsed = time.monotonic() - t0
+            live = api.get("/api/state", timeout=60.0).json()
+        machine = baseline.result()
+        api.post("/api/trials/current/stop", json={"status": "ok"}).raise_for_status()
+        for _ in range(100):
+            row = api.get(f"/api/trials/{trial_id}").json()
+            if row["status"] != "running":
+                break
+            time.sleep(0.1)
+        sent = panel.evaluate("window.soaDriver.sent") - sent_before
+    figures: dict[str, Any] = {
+        "seconds": elapsed,
+        "loop": stats["loop"],
+        "view": stats["view"],
+        "writer": stats["writer"],
+        "trial": {
+            "id": trial_id,
+            "samples_stored": row["samples_count"],
+            "status": row["status"],
+        },
+        "panel_inputs_sent": sent,
+        "state_at_end": {"input_age_s": live.get("input_age_s"), "loop_hz": live["loop_hz"]},
+        "machine_baseline": machine,
+    }
+    if isinstance(load, WebStress):
+        figures["stress"] = load.figures()
+    return figures
+
+
+def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in d.items():
+        if isinstance(value, dict):
+            out.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+def side_by_side(figures: dict[str, Any], emit: Callable[[str], None]) -> None:
+    """Write ``{"unstressed": ..., "stressed": ...}`` as one line per figure, both columns."""
+    left, right = _flatten(figures["unstressed"]), _flatten(figures["stressed"])
+    keys = list(left) + [k for k in right if k not in left]
+    width = max(len(k) for k in keys)
+
+    def cell(value: Any) -> str:
+        if isinstance(value, float):
+            return f"{value:.4g}"
+        return "-" if value is None else str(value)
+
+    emit("bench serve --stress")
+    emit(f"  {'':{width}}  {'unstressed':>14}  {'stressed':>14}")
+    for key in keys:
+        a = cell(left[key]) if key in left else ""
+        b = cell(right[key]) if key in right else ""
+        emit(f"  {key:{width}}  {a:>14}  {b:>14}")

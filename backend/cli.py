@@ -583,10 +583,20 @@ def _cmd_bench_cohort_tick(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench_serve(args: argparse.Namespace) -> int:
-    from backend.bench_server import bench_serve  # noqa: PLC0415
+    from backend.bench_server import bench_serve, side_by_side  # noqa: PLC0415
 
-    figures = bench_serve(args.seconds, progress=lambda msg: print(msg, flush=True))
-    _emit(figures, "bench serve", args.json)
+    figures = bench_serve(
+        args.seconds,
+        progress=lambda msg: print(msg, flush=True),
+        stress=args.stress,
+        export_samples=args.export_samples,
+    )
+    if not args.stress:
+        _emit(figures, "bench serve", args.json)
+        return 0
+    side_by_side(figures, print)
+    if args.json:
+        print(json.dumps(figures, allow_nan=True))
     return 0
 
 
@@ -869,6 +879,18 @@ def build_parser() -> argparse.ArgumentParser:
         "serve", help="the running service with the panel and display open in Chromium"
     )
     bsrv.add_argument("--seconds", type=_positive(float), default=30.0)
+    bsrv.add_argument(
+        "--stress",
+        action="store_true",
+        help="run twice: as is, then under 80 MB bodies, a large export, 20 polling pages "
+        "and an API fuzzer; both side by side",
+    )
+    bsrv.add_argument(
+        "--export-samples",
+        type=_positive(int),
+        default=10_000_000,
+        help="with --stress: synthetic samples seeded into the database for the export",
+    )
     bsrv.add_argument("--json", action="store_true", help="last stdout line: one JSON object")
     bsrv.set_defaults(func=_cmd_bench_serve)
     blat = bench.add_parser(
