@@ -346,6 +346,10 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         input=args.input,
         rehearsal=args.rehearsal or None,
         rehearsal_speed=args.rehearsal_speed,
+        # A process of its own unless asked otherwise (flag, or SOALAB_CONTROL_PROCESS).
+        control_process=False
+        if args.control_in_process
+        else (None if "SOALAB_CONTROL_PROCESS" in os.environ else True),
     )
     if settings.robot == "gen3":
         from backend.robots.gen3 import load_kortex_api  # noqa: PLC0415
@@ -680,6 +684,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="X",
         help="with --rehearsal: run time X times faster than real time (1-20)",
+    )
+    serve.add_argument(
+        "--control-in-process",
+        action="store_true",
+        help="run the control loop in the web server's process (default: a process of its "
+        "own, so the web side's load cannot make it miss ticks)",
     )
     serve.set_defaults(func=_cmd_serve)
 

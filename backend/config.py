@@ -122,6 +122,11 @@ class Settings(BaseSettings):
         description="the address tablets reach the service at, for the pairing QR code "
         "(default: the address the panel was opened at)",
     )
+    control_process: bool = Field(
+        False,
+        description="run the control loop, the robot driver and the 3D views in a process of "
+        "their own, apart from the web server (soalab serve does, unless --control-in-process)",
+    )
     rehearsal: bool = Field(
         False, description="a scripted participant drives every trial (a dry run, no people)"
     )

@@ -15,7 +15,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from backend.config import InputName, Settings
-from backend.control.loop import LoopConfig, RealTimeClock
+from backend.control.child import make_clock
+from backend.control.loop import LoopConfig
+from backend.control.process import ControlProcess, ViewProxy
 from backend.control.service import ControlService, ServiceError
 from backend.inputs.hub import InputHub
 from backend.inputs.mappings import GamepadMappings
@@ -53,7 +55,7 @@ def check_server_input() -> None:
 
 
 def make_server_devices(
-    settings: Settings, service: ControlService, mappings: GamepadMappings
+    settings: Settings, service: ControlService | ControlProcess, mappings: GamepadMappings
 ) -> ServerDevices:
     """The server's input devices feeding ``service``'s hub (not started yet).
 
@@ -108,30 +110,33 @@ class Runtime:
         )
         self.database_label = self.store.label
         self.mappings = GamepadMappings(settings.data_dir / "gamepad_mappings.json")
-        robot = make_robot(settings)
-        config = LoopConfig(
-            rate_hz=robot.control_rate_hz,
-            v_max=settings.v_max,
-            input_timeout_s=settings.input_timeout_s,
-        )
-        # A rehearsal's ticks are shorter than the clock's final spin: sleep only.
-        clock = (
-            RealTimeClock(speed=settings.rehearsal_speed, spin_s=0.0)
-            if settings.rehearsal_speed > 1.0
-            else RealTimeClock()
-        )
-        #: Where every participant input arrives (pages, server devices), on the loop's clock.
-        self.hub = InputHub(clock.now)
-        self.service = ControlService(
-            robot,
-            self.store,
-            config=config,
-            clock=clock,
-            settings_snapshot=settings.model_dump(mode="json"),
-            rehearsal=settings.rehearsal,
-            cpu_wakeup_latency_us=settings.cpu_wakeup_latency_us,
-            hub=self.hub,
-        )
+        self.service: ControlService | ControlProcess
+        if settings.control_process:
+            # The loop, the robot and the 3D views in a process of their own (see
+            # backend.control.process): nothing the web side does holds their GIL.
+            self.service = ControlProcess(settings, self.store)
+            self.hub: InputHub = self.service.hub
+        else:
+            robot = make_robot(settings)
+            config = LoopConfig(
+                rate_hz=robot.control_rate_hz,
+                v_max=settings.v_max,
+                input_timeout_s=settings.input_timeout_s,
+            )
+            clock = make_clock(settings)
+            #: Where every participant input arrives (pages, server devices), on the loop's
+            #: clock.
+            self.hub = InputHub(clock.now)
+            self.service = ControlService(
+                robot,
+                self.store,
+                config=config,
+                clock=clock,
+                settings_snapshot=settings.model_dump(mode="json"),
+                rehearsal=settings.rehearsal,
+                cpu_wakeup_latency_us=settings.cpu_wakeup_latency_us,
+                hub=self.hub,
+            )
         #: Where the participant's input is read now (the panel may switch it).
         self.input: InputName = settings.input
         self._input_lock = threading.Lock()
@@ -144,7 +149,7 @@ class Runtime:
         cut = self.study.recover()
         if cut:
             log.warning("sessions %s resume with an interrupted trial to re-run", cut)
-        self.view: ViewService | None = None
+        self.view: ViewService | ViewProxy | None = None
         #: The replay the panel opened (``soalab replay`` in a child process), if any.
         self.replay = ReplayProcess(settings.resolved_database_url, settings.data_dir)
         self.viser_port: int | None = None
@@ -155,20 +160,24 @@ class Runtime:
         self.service.start()
         if self.server_devices is not None:
             self.server_devices.start()
-        try:
-            self.view = ViewService.start(
-                self.service,
-                self.settings,
-                host=self.settings.viser_host,
-                show_alpha=lambda: self.service.alpha_shown,
-                alpha_blind=lambda: self.service.blind,
-            )
-        except BaseException:
-            if self.server_devices is not None:
-                self.server_devices.stop()
-            self.service.shutdown()
-            self.store.close()
-            raise
+        if isinstance(self.service, ControlProcess):
+            self.view = self.service.view
+            self.service.add_restart_listener(self._control_restarted)
+        else:
+            try:
+                self.view = ViewService.start(
+                    self.service,
+                    self.settings,
+                    host=self.settings.viser_host,
+                    show_alpha=lambda: self.service.alpha_shown,
+                    alpha_blind=lambda: self.service.blind,
+                )
+            except BaseException:
+                if self.server_devices is not None:
+                    self.server_devices.stop()
+                self.service.shutdown()
+                self.store.close()
+                raise
         self.viser_port = self.view.participant_port
         self.viser_experimenter_port = self.view.experimenter_port
         log.info(
@@ -181,6 +190,12 @@ class Runtime:
             self.database_label,
         )
         return self
+
+    def _control_restarted(self) -> None:
+        """A new control process took over: its 3D views may listen on other ports."""
+        if self.view is not None:
+            self.viser_port = self.view.participant_port
+            self.viser_experimenter_port = self.view.experimenter_port
 
     def stop(self) -> None:
         """Close the running trial as interrupted, stop the arm, flush and close storage."""

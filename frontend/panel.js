@@ -210,6 +210,12 @@
     if (s.workspace_limited) flags.push("workspace limit");
     if (s.at_goal) flags.push("at goal");
     else if (s.goal_limited) flags.push("slowing near goal");
+    if (s.loop_running === false) flags.push("CONTROL LOOP NOT RUNNING");
+    const cp = s.control_process;
+    if (cp && cp.last_exit) {
+      flags.push(`${cp.last_exit}: a trial running then was interrupted` +
+        (cp.starts > 1 ? `; a new control process took over (${cp.starts - 1} restart(s))` : ""));
+    }
     $("l-safety").textContent = flags.length ? flags.join(", ") : "ok";
     $("l-grasp").textContent = graspText(s);
     $("l-grasp").classList.toggle("refused", Boolean(s.grasp_refused));

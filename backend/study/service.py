@@ -47,6 +47,7 @@ from sqlalchemy import Connection
 from sqlalchemy.exc import IntegrityError
 
 from backend.control.assistance import Assistance
+from backend.control.process import ControlProcess
 from backend.control.service import ControlService, DialNotAtStartError, ServiceError, TrialSpec
 from backend.storage.record_check import RecordCheck, check_record
 from backend.study import runner
@@ -181,7 +182,7 @@ def rated_steps(plan: Plan, step: Step) -> list[Step]:
 class StudyService:
     """Participants, sessions and the tablet; see the module docstring."""
 
-    def __init__(self, store: StudyStore, control: ControlService | None) -> None:
+    def __init__(self, store: StudyStore, control: ControlService | ControlProcess | None) -> None:
         self.store = store
         self.control = control
         self._lock = threading.RLock()

@@ -1,0 +1,179 @@
+"""The control loop in a process of its own: the service as ``soalab serve`` runs it.
+
+The app runs here (the test's process is the web side); the loop, the twin
+and the 3D views run in the control process it starts.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import threading
+import time
+from collections.abc import Iterator
+from typing import Any
+
+import pytest
+from fastapi.testclient import TestClient
+
+from backend.bench_stress import MachineBaseline
+from backend.main import create_app
+from backend.runtime import Runtime
+from backend.vocabulary import EventKind
+from tests.api.conftest import make_settings
+
+#: Slack over the machine's own wake-up misses in the same window: the loop and the probe
+#: are two threads on a 2-core machine shared with other work, not one.
+MISSED_SLACK = 10
+
+
+@pytest.fixture(scope="module")
+def client(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]:
+    settings = make_settings(tmp_path_factory.mktemp("soalab-data"), control_process=True)
+    with TestClient(create_app(settings), base_url="http://127.0.0.1") as c:
+        yield c
+
+
+def _runtime(client: TestClient) -> Runtime:
+    rt: Runtime = client.app.state.runtime  # type: ignore[attr-defined]
+    return rt
+
+
+def _wait(predicate: Any, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def _start(client: TestClient) -> int:
+    r = client.post("/api/trials", json={"task": "cylinder", "goal": "far"})
+    assert r.status_code == 201, r.text
+    return int(r.json()["id"])
+
+
+def _stop_if_running(client: TestClient) -> None:
+    if client.get("/api/state").json()["state"] == "running":
+        client.post("/api/trials/current/stop", json={"status": "aborted"})
+
+
+def test_the_loop_runs_in_another_process(client: TestClient) -> None:
+    state = client.get("/api/state").json()
+    pid = state["control_process"]["pid"]
+    assert pid is not None and pid != os.getpid()
+    assert state["loop_running"] is True
+    health = client.get("/api/health").json()
+    assert health["loop_running"] is True and health["loop_hz"] > 100
+    trial_id = _start(client)
+    _wait(lambda: client.get("/api/state").json()["state"] == "running", 5, "the trial")
+    time.sleep(0.5)
+    client.post("/api/trials/current/stop", json={"status": "ok"}).raise_for_status()
+    _wait(lambda: client.get(f"/api/trials/{trial_id}").json()["status"] == "ok", 10, "the close")
+    row = client.get(f"/api/trials/{trial_id}").json()
+    assert row["samples_count"] > 100  # the child's samples were stored here
+    stats = client.get("/api/loop-stats").json()
+    assert stats["view"]["participant_port"] == health["viser_port"]
+
+
+def test_a_heavy_parse_on_the_web_side_costs_the_loop_no_ticks(client: TestClient) -> None:
+    # 80 MB of JSON parsed here holds this process's GIL for a second or more: in one
+    # process with the loop, that is hundreds of missed ticks.
+    big = "[" + "1," * 40_000_000 + "1]"
+    client.post("/api/loop-stats/reset").raise_for_status()
+    baseline = MachineBaseline(3.0).start()
+    t0 = time.perf_counter()
+    parses = 0
+    while time.perf_counter() - t0 < 2.5:
+        json.loads(big)
+        parses += 1
+    # And the body through the service's door (refused at 413, unread).
+    refused = client.post(
+        "/api/trials", content=big.encode(), headers={"Content-Type": "application/json"}
+    )
+    machine = baseline.result()
+    loop = client.get("/api/loop-stats").json()["loop"]
+    assert parses >= 1 and refused.status_code == 413
+    missed = loop["missed_ticks_since_reset"]
+    busy = missed - loop["missed_ticks_waiting_since_reset"]
+    assert loop["ticks_since_reset"] > 1000
+    assert busy == 0, loop
+    assert missed <= machine["missed_wakeups"] + MISSED_SLACK, (loop, machine)
+
+
+def test_estop_crosses_the_boundary_within_a_tick(client: TestClient) -> None:
+    rt = _runtime(client)
+    trial_id = _start(client)
+    time.sleep(0.3)
+    t_request = rt.service.clock.now()
+    r = client.post("/api/estop")
+    assert r.status_code == 200, r.text
+    assert client.get("/api/state").json()["state"] == "estop"
+    _wait(lambda: client.get(f"/api/trials/{trial_id}").json()["status"] != "running", 10, "close")
+    assert client.get(f"/api/trials/{trial_id}").json()["status"] == "aborted"
+    rt.store.flush(5.0)
+    events = [e for e in rt.store.list_events(trial_id) if e["kind"] == EventKind.ESTOP]
+    assert len(events) == 1
+    # Applied by the control thread before a tick: within a few periods of the request
+    # leaving this thread (the pipe and two thread wake-ups on a loaded machine).
+    assert events[0]["t"] - t_request < 0.05, (events[0]["t"], t_request)
+    client.post("/api/estop/release").raise_for_status()
+    assert client.get("/api/state").json()["state"] == "idle"
+
+
+def test_a_killed_control_process_interrupts_the_trial_and_is_replaced(
+    client: TestClient,
+) -> None:
+    rt = _runtime(client)
+    _stop_if_running(client)
+    trial_id = _start(client)
+    time.sleep(0.5)
+    before = client.get("/api/state").json()["control_process"]
+    os.kill(before["pid"], signal.SIGKILL)
+    _wait(
+        lambda: client.get(f"/api/trials/{trial_id}").json()["status"] == "interrupted",
+        10,
+        "the trial closed as interrupted",
+    )
+    state = client.get("/api/state").json()
+    assert state["trial"] is None
+    assert "control process stopped" in (state["control_process"]["last_exit"] or "")
+    rt.store.flush(5.0)
+    faults = [e for e in rt.store.list_events(trial_id) if e["kind"] == EventKind.ROBOT_FAULT]
+    assert faults and "control process" in json.dumps(faults[-1]["detail"])
+    # A new control process takes over, and trials run again.
+    _wait(
+        lambda: (
+            client.get("/api/state").json()["control_process"]["starts"] == before["starts"] + 1
+            and client.get("/api/state").json()["loop_running"]
+        ),
+        90,
+        "a new control process",
+    )
+    after = client.get("/api/state").json()["control_process"]
+    assert after["pid"] != before["pid"]
+    health = client.get("/api/health").json()
+    assert health["viser_port"] == rt.viser_port
+    second = _start(client)
+    time.sleep(0.3)
+    client.post("/api/trials/current/stop", json={"status": "ok"}).raise_for_status()
+    _wait(lambda: client.get(f"/api/trials/{second}").json()["status"] == "ok", 10, "close")
+
+
+def test_trial_end_listeners_hear_of_every_trial(client: TestClient) -> None:
+    rt = _runtime(client)
+    heard: list[tuple[int, str]] = []
+    done = threading.Event()
+
+    def listener(trial_id: int, status: str, _success: bool | None) -> None:
+        heard.append((trial_id, status))
+        done.set()
+
+    rt.service.add_trial_end_listener(listener)
+    _stop_if_running(client)
+    trial_id = _start(client)
+    client.post("/api/trials/current/stop", json={"status": "aborted"}).raise_for_status()
+    assert done.wait(10.0)
+    assert (trial_id, "aborted") in heard
