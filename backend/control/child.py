@@ -22,6 +22,7 @@ import contextlib
 import itertools
 import logging
 import os
+import pickle
 import threading
 import time
 from collections import deque
@@ -90,6 +91,23 @@ def make_clock(settings: Settings, t0: float | None = None) -> RealTimeClock:
     if t0 is not None:
         return SharedClock(t0, spin_s=clock.spin_s, speed=clock.speed)
     return clock
+
+
+def portable_error(exc: BaseException) -> BaseException:
+    """``exc`` as it can cross the pipe: itself when it pickles back, else its nearest
+    well-known class with its message (a ``ServiceError`` stays one, so the API still
+    answers 409)."""
+    from backend.control.errors import DialNotAtStartError, ServiceError  # noqa: PLC0415
+    from backend.robots.base import RobotError  # noqa: PLC0415
+
+    try:
+        pickle.loads(pickle.dumps(exc))
+    except Exception:
+        for kind in (DialNotAtStartError, ServiceError, RobotError, ValueError, RuntimeError):
+            if isinstance(exc, kind):
+                return kind(str(exc))
+        return RuntimeError(f"{type(exc).__name__}: {exc}")
+    return exc
 
 
 class Outbox:
@@ -289,7 +307,7 @@ class _Child:
                 result = attr(*args, **kwargs) if callable(attr) else attr
             reply: tuple[Any, ...] = ("reply", req, True, result, service.snapshot())
         except Exception as exc:
-            reply = ("reply", req, False, exc, service.snapshot())
+            reply = ("reply", req, False, portable_error(exc), service.snapshot())
         with contextlib.suppress(OSError, ValueError):
             self.send(reply)
 

@@ -46,7 +46,13 @@ from multiprocessing.connection import Connection
 from multiprocessing.process import BaseProcess
 from typing import TYPE_CHECKING, Any
 
-from backend.control.child import STUDY_TOKEN, ControlConfig, make_clock, run_control_process
+from backend.control.child import (
+    STUDY_TOKEN,
+    ControlConfig,
+    make_clock,
+    portable_error,
+    run_control_process,
+)
 from backend.control.errors import ServiceError
 from backend.control.loop import LoopConfig
 from backend.control.trial_state import TrialState
@@ -211,6 +217,8 @@ class ControlProcess:
         self._ids = itertools.count(1)
         self._child: _Child | None = None
         self._lock = threading.Lock()
+        #: Held while a control process starts: shutdown waits for a restart under way.
+        self._spawn_lock = threading.Lock()
         self._closing = False
         self._snapshot: dict[str, Any] = {}
         self._trial_end_listeners: list[Callable[[int, str, bool | None], None]] = []
@@ -229,7 +237,8 @@ class ControlProcess:
     def start(self) -> None:
         """Start the control process and wait until its loop runs and its views listen."""
         self.hub.sink = self._send_hub
-        self._spawn()
+        with self._spawn_lock:
+            self._spawn()
 
     def _spawn(self) -> None:
         ctx = multiprocessing.get_context("spawn")
@@ -270,17 +279,25 @@ class ControlProcess:
     def shutdown(self, timeout_s: float = 10.0) -> None:
         """End a running trial as interrupted, stop the loop, the arm and the views."""
         self._closing = True
-        child = self._child
-        if child is None:
-            return
-        with contextlib.suppress(OSError, ValueError):
-            self._send(child, ("shutdown",))
-        child.bye.wait(timeout_s + 5.0)
+        with self._spawn_lock:  # a restart under way finishes first
+            child = self._child
+        if child is not None:
+            self._stop_child(child, timeout_s)
+        self.hub.sink = None
+
+    def _stop_child(self, child: _Child, timeout_s: float) -> None:
+        if child.process.is_alive() and not child.bye.is_set():
+            with contextlib.suppress(OSError, ValueError):
+                self._send(child, ("shutdown",))
+            deadline = time.monotonic() + timeout_s + 5.0
+            while (
+                not child.bye.is_set() and child.process.is_alive() and time.monotonic() < deadline
+            ):
+                child.bye.wait(0.1)
         child.process.join(timeout_s)
         if child.process.is_alive():
             child.process.kill()
             child.process.join(5.0)
-        self.hub.sink = None
 
     @property
     def pid(self) -> int | None:
@@ -332,8 +349,14 @@ class ControlProcess:
                     batch = child.conn.recv()
                 except (EOFError, OSError):
                     break
+                except Exception:  # a message that cannot be read: the rest still can
+                    log.exception("a message from the control process could not be read")
+                    continue
                 for msg in batch:
-                    self._handle(child, msg)
+                    try:
+                        self._handle(child, msg)
+                    except Exception:
+                        log.exception("a message from the control process failed: %r", msg[0])
                 if child.bye.is_set():
                     break
         finally:
@@ -392,7 +415,7 @@ class ControlProcess:
                 raise ServiceError(f"no storage call {name!r}")
             reply: tuple[Any, ...] = ("store_reply", req, True, value)
         except Exception as exc:
-            reply = ("store_reply", req, False, exc)
+            reply = ("store_reply", req, False, portable_error(exc))
         with contextlib.suppress(OSError, ValueError):
             self._send(child, reply)
 
@@ -451,7 +474,10 @@ class ControlProcess:
         while not self._closing:
             time.sleep(delay)
             try:
-                self._spawn()
+                with self._spawn_lock:
+                    if self._closing:
+                        return
+                    self._spawn()
             except ServiceError:
                 log.exception("the control process could not be restarted; trying again")
                 delay = min(10.0, delay * 2)

@@ -177,3 +177,17 @@ def test_trial_end_listeners_hear_of_every_trial(client: TestClient) -> None:
     client.post("/api/trials/current/stop", json={"status": "aborted"}).raise_for_status()
     assert done.wait(10.0)
     assert (trial_id, "aborted") in heard
+
+
+def test_a_refused_call_is_refused_and_the_control_process_keeps_running(
+    client: TestClient,
+) -> None:
+    _stop_if_running(client)
+    pid = client.get("/api/state").json()["control_process"]["pid"]
+    # The trial state machine's own error (not picklable as is) crosses as a ServiceError.
+    refused = client.post("/api/trials/current/stop", json={"status": "aborted"})
+    assert refused.status_code == 409, refused.text
+    trial_id = _start(client)
+    client.post("/api/trials/current/stop", json={"status": "aborted"}).raise_for_status()
+    assert client.get(f"/api/trials/{trial_id}").json()["id"] == trial_id
+    assert client.get("/api/state").json()["control_process"]["pid"] == pid
