@@ -172,6 +172,7 @@ class WebStress:
         with httpx.Client(base_url=self.base_url, timeout=600.0) as client:
             while not self._stop.is_set():
                 t0 = time.perf_counter()
+                self._count("export", "requests sent")
                 try:
                     with client.stream("GET", "/api/export") as r:
                         n = 0
