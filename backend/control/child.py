@@ -23,6 +23,7 @@ import itertools
 import logging
 import os
 import pickle
+import signal
 import threading
 import time
 from collections import deque
@@ -456,7 +457,12 @@ class _Child:
 
 
 def run_control_process(conn: Connection, cfg: ControlConfig) -> None:
-    """The control process's entry point (``multiprocessing``, ``spawn``)."""
+    """The control process's entry point (``multiprocessing``, ``spawn``).
+
+    Ctrl-C in a terminal goes to the whole process group: the control process ignores
+    SIGINT and lets the service stop it (the running trial is closed through the service).
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     logging.basicConfig(
         level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s [control] %(message)s"
     )
