@@ -176,6 +176,7 @@ def bench_serve(
     progress: Callable[[str], None] | None = None,
     stress: bool = False,
     export_samples: int = 10_000_000,
+    control_in_process: bool = False,
 ) -> dict[str, Any]:
     """Run one recorded trial for ``seconds`` with the panel and the participant display open.
 
@@ -188,6 +189,8 @@ def bench_serve(
     "stressed": ...}``, each holding what a run without ``stress`` returns.
     Every run carries ``machine_baseline``: the wake-up misses a probe of its
     own (``cyclictest`` where installed) saw on the machine in the same window.
+    ``control_in_process`` serves with the loop in the web server's process
+    (``soalab serve --control-in-process``), for the comparison.
     """
     from playwright.sync_api import sync_playwright  # noqa: PLC0415 (a dev dependency)
 
@@ -207,7 +210,8 @@ def bench_serve(
         seeded = export_samples
         say(f"seeded in {seed_s:.0f} s")
     say(f"starting soalab serve (data in {root})")
-    server = start_server(data_dir, root / "server.log")
+    env = {"SOALAB_CONTROL_PROCESS": "0"} if control_in_process else None
+    server = start_server(data_dir, root / "server.log", env=env)
     try:
         with sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=chromium, args=CHROMIUM_ARGS)
@@ -290,6 +294,8 @@ def _one_trial(
         },
         "panel_inputs_sent": sent,
         "state_at_end": {"input_age_s": live.get("input_age_s"), "loop_hz": live["loop_hz"]},
+        # The loop's own process (None: it ran in the web server's).
+        "control_process": live.get("control_process"),
         "machine_baseline": machine,
     }
     if isinstance(load, WebStress):

@@ -594,6 +594,7 @@ def _cmd_bench_serve(args: argparse.Namespace) -> int:
         progress=lambda msg: print(msg, flush=True),
         stress=args.stress,
         export_samples=args.export_samples,
+        control_in_process=args.control_in_process,
     )
     if not args.stress:
         _emit(figures, "bench serve", args.json)
@@ -900,6 +901,11 @@ def build_parser() -> argparse.ArgumentParser:
         type=_positive(int),
         default=10_000_000,
         help="with --stress: synthetic samples seeded into the database for the export",
+    )
+    bsrv.add_argument(
+        "--control-in-process",
+        action="store_true",
+        help="serve with the control loop in the web server's process (for comparison)",
     )
     bsrv.add_argument("--json", action="store_true", help="last stdout line: one JSON object")
     bsrv.set_defaults(func=_cmd_bench_serve)

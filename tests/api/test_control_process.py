@@ -191,3 +191,37 @@ def test_a_refused_call_is_refused_and_the_control_process_keeps_running(
     client.post("/api/trials/current/stop", json={"status": "aborted"}).raise_for_status()
     assert client.get(f"/api/trials/{trial_id}").json()["id"] == trial_id
     assert client.get("/api/state").json()["control_process"]["pid"] == pid
+
+
+def test_a_study_trial_is_recorded_with_its_step_and_a_killed_loop_interrupts_it(
+    client: TestClient,
+) -> None:
+    from tests.api.test_study_api import act, new_session, ok, skip_to, view  # noqa: PLC0415
+
+    _stop_if_running(client)
+    sid = new_session(client)["id"]
+    skip_to(client, sid, "perception/round-2/trial-1")
+    running = ok(act(client, sid, "start_trial"))
+    assert running["stage"] == "running"
+    trial_id = running["trial_id"]
+    # The study's own writes committed with the trial's row, across the boundary.
+    row = client.get(f"/api/trials/{trial_id}").json()
+    assert (row["session_id"], row["step"], row["attempt"]) == (
+        sid,
+        "perception/round-2/trial-1",
+        1,
+    )
+    assert client.get("/api/state").json()["alpha_blinded"] is True
+    before = client.get("/api/state").json()["control_process"]
+    os.kill(before["pid"], signal.SIGKILL)
+    _wait(lambda: view(client, sid)["stage"] == "interrupted", 15, "the session interrupted")
+    assert client.get(f"/api/trials/{trial_id}").json()["status"] == "interrupted"
+    _wait(
+        lambda: (
+            client.get("/api/state").json()["control_process"]["starts"] == before["starts"] + 1
+        ),
+        90,
+        "a new control process",
+    )
+    rerun = ok(act(client, sid, "rerun", reason="the control process was restarted"))
+    assert (rerun["stage"], rerun["attempt"]) == ("ready", 2)
