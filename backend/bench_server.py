@@ -223,7 +223,12 @@ def bench_serve(
             display_ctx = browser.new_context(viewport={"width": 1280, "height": 800})
             display = display_ctx.new_page()
             display.goto(f"http://127.0.0.1:{server.viser_port}/")
-            display.get_by_test_id("alpha-percent").wait_for(timeout=30_000)
+            # In the page's own world: the display's page is busy drawing (software WebGL),
+            # and a locator's wait, in a world of Playwright's own, sometimes never got a turn.
+            display.wait_for_function(
+                "document.querySelector('[data-testid=alpha-percent]') !== null",
+                timeout=60_000,
+            )
             panel.bring_to_front()
             if not stress:
                 figures = _one_trial(server, panel, seconds, say, stressed=False)

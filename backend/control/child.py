@@ -61,6 +61,9 @@ INLINE_CALLS = frozenset(
         "set_blind",
     }
 )
+#: Most messages pickled in one send: pickling holds this process's GIL, and a trial's
+#: start hands over up to ``PRE_START_MAX_S`` of armed samples at once.
+MAX_BATCH = 32
 #: The key of ``study`` that names the parent's study coordinates (see ``ShippingStore``).
 STUDY_TOKEN = "__control_process_token__"
 
@@ -122,15 +125,20 @@ class Outbox:
         self._items.append(item)
         self._wake.set()
 
-    def drain(self, timeout_s: float) -> list[tuple[Any, ...]]:
-        """Everything queued, waiting up to ``timeout_s`` for the first item."""
+    def drain(self, timeout_s: float, max_items: int) -> list[tuple[Any, ...]]:
+        """Up to ``max_items`` queued, oldest first, waiting up to ``timeout_s`` for one."""
         if not self._items:
             self._wake.wait(timeout_s)
         self._wake.clear()
-        out = []
-        while self._items:
+        out: list[tuple[Any, ...]] = []
+        while self._items and len(out) < max_items:
             out.append(self._items.popleft())
+        if self._items:
+            self._wake.set()
         return out
+
+    def __len__(self) -> int:
+        return len(self._items)
 
 
 class _ShippingRecorder:
@@ -277,14 +285,31 @@ class _Child:
 
     def sender(self) -> None:
         while not self._stopping.is_set():
-            items = self.outbox.drain(0.1)
-            if items:
+            items = self.outbox.drain(0.1, MAX_BATCH)
+            if not items:
+                continue
+            try:
+                self._send_batch(items)
+            except (OSError, ValueError):
+                self._fail_pending()
+                return
+
+    def _send_batch(self, items: list[tuple[Any, ...]]) -> None:
+        try:
+            data = pickle.dumps(items)
+        except Exception:  # one message that does not pickle: send the others
+            log.exception("a batch for the service did not pickle; sending it item by item")
+            for item in items:
                 try:
-                    with self._send_lock:
-                        self.conn.send(items)
-                except (OSError, ValueError):
-                    self._fail_pending()
-                    return
+                    data = pickle.dumps([item])
+                except Exception:
+                    log.exception("dropped a %r message that does not pickle", item[0])
+                    continue
+                with self._send_lock:
+                    self.conn.send_bytes(data)
+            return
+        with self._send_lock:
+            self.conn.send_bytes(data)
 
     def snapshots(self) -> None:
         service = self.service
@@ -309,8 +334,9 @@ class _Child:
             reply: tuple[Any, ...] = ("reply", req, True, result, service.snapshot())
         except Exception as exc:
             reply = ("reply", req, False, portable_error(exc), service.snapshot())
-        with contextlib.suppress(OSError, ValueError):
-            self.send(reply)
+        # Through the outbox: what the call recorded (events, samples) reaches the service
+        # before its answer, and the answer's live state after every older one.
+        self.outbox.put(reply)
 
     def receive(self) -> str:
         hub, service = self.hub, self.service
@@ -430,7 +456,7 @@ class _Child:
                 service.shutdown()
             finally:
                 deadline = time.monotonic() + 5.0
-                while self.outbox._items and time.monotonic() < deadline:
+                while len(self.outbox) and time.monotonic() < deadline:
                     time.sleep(0.01)
                 self._stopping.set()
                 sender.join(2.0)
