@@ -34,6 +34,7 @@ from multiprocessing.connection import Connection
 from typing import TYPE_CHECKING, Any
 
 from backend.control.loop import RealTimeClock
+from backend.control.realtime import raise_service_priority
 from backend.control.sample import Sample
 from backend.inputs.hub import InputHub
 from backend.inputs.state import InputState
@@ -61,9 +62,6 @@ INLINE_CALLS = frozenset(
         "set_blind",
     }
 )
-#: Most messages pickled in one send: pickling holds this process's GIL, and a trial's
-#: start hands over up to ``PRE_START_MAX_S`` of armed samples at once.
-MAX_BATCH = 32
 #: The key of ``study`` that names the parent's study coordinates (see ``ShippingStore``).
 STUDY_TOKEN = "__control_process_token__"
 
@@ -125,20 +123,15 @@ class Outbox:
         self._items.append(item)
         self._wake.set()
 
-    def drain(self, timeout_s: float, max_items: int) -> list[tuple[Any, ...]]:
-        """Up to ``max_items`` queued, oldest first, waiting up to ``timeout_s`` for one."""
+    def drain(self, timeout_s: float) -> list[tuple[Any, ...]]:
+        """Everything queued, waiting up to ``timeout_s`` for the first item."""
         if not self._items:
             self._wake.wait(timeout_s)
         self._wake.clear()
-        out: list[tuple[Any, ...]] = []
-        while self._items and len(out) < max_items:
+        out = []
+        while self._items:
             out.append(self._items.popleft())
-        if self._items:
-            self._wake.set()
         return out
-
-    def __len__(self) -> int:
-        return len(self._items)
 
 
 class _ShippingRecorder:
@@ -285,31 +278,18 @@ class _Child:
 
     def sender(self) -> None:
         while not self._stopping.is_set():
-            items = self.outbox.drain(0.1, MAX_BATCH)
-            if not items:
-                continue
-            try:
-                self._send_batch(items)
-            except (OSError, ValueError):
-                self._fail_pending()
-                return
-
-    def _send_batch(self, items: list[tuple[Any, ...]]) -> None:
-        try:
-            data = pickle.dumps(items)
-        except Exception:  # one message that does not pickle: send the others
-            log.exception("a batch for the service did not pickle; sending it item by item")
-            for item in items:
+            items = self.outbox.drain(0.1)
+            if items:
                 try:
-                    data = pickle.dumps([item])
-                except Exception:
-                    log.exception("dropped a %r message that does not pickle", item[0])
-                    continue
-                with self._send_lock:
-                    self.conn.send_bytes(data)
-            return
-        with self._send_lock:
-            self.conn.send_bytes(data)
+                    with self._send_lock:
+                        self.conn.send(items)
+                except (OSError, ValueError):
+                    self._fail_pending()
+                    return
+                except Exception:  # a message that does not pickle: the batch is lost, not the rest
+                    log.exception(
+                        "dropped %d messages for the service: they do not pickle", len(items)
+                    )
 
     def snapshots(self) -> None:
         service = self.service
@@ -334,9 +314,8 @@ class _Child:
             reply: tuple[Any, ...] = ("reply", req, True, result, service.snapshot())
         except Exception as exc:
             reply = ("reply", req, False, portable_error(exc), service.snapshot())
-        # Through the outbox: what the call recorded (events, samples) reaches the service
-        # before its answer, and the answer's live state after every older one.
-        self.outbox.put(reply)
+        with contextlib.suppress(OSError, ValueError):
+            self.send(reply)
 
     def receive(self) -> str:
         hub, service = self.hub, self.service
@@ -456,7 +435,7 @@ class _Child:
                 service.shutdown()
             finally:
                 deadline = time.monotonic() + 5.0
-                while len(self.outbox) and time.monotonic() < deadline:
+                while self.outbox._items and time.monotonic() < deadline:
                     time.sleep(0.01)
                 self._stopping.set()
                 sender.join(2.0)
@@ -489,6 +468,10 @@ def run_control_process(conn: Connection, cfg: ControlConfig) -> None:
     SIGINT and lets the service stop it (the running trial is closed through the service).
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # Every thread of this process at SCHED_FIFO 1 (the control thread raises itself to 50),
+    # whatever the service's own threads run at: when one of them holds this process's GIL,
+    # no ordinary process may park it while the control thread waits (a priority inversion).
+    raise_service_priority()
     logging.basicConfig(
         level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s [control] %(message)s"
     )

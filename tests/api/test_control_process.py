@@ -78,29 +78,36 @@ def test_the_loop_runs_in_another_process(client: TestClient) -> None:
     assert stats["view"]["participant_port"] == health["viser_port"]
 
 
+def _window(client: TestClient, seconds: float, work: Any) -> tuple[dict[str, Any], int]:
+    """The loop's figures and the machine's wake-up misses over ``seconds`` of ``work()``."""
+    client.post("/api/loop-stats/reset").raise_for_status()
+    baseline = MachineBaseline(seconds).start()
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        work()
+    machine = baseline.result()
+    return client.get("/api/loop-stats").json()["loop"], int(machine["missed_wakeups"])
+
+
 def test_a_heavy_parse_on_the_web_side_costs_the_loop_no_ticks(client: TestClient) -> None:
     # 80 MB of JSON parsed here holds this process's GIL for a second or more: in one
-    # process with the loop, that is hundreds of missed ticks.
+    # process with the loop, that is nearly every tick missed (it ran 35 of 1,250).
     big = "[" + "1," * 40_000_000 + "1]"
-    client.post("/api/loop-stats/reset").raise_for_status()
-    baseline = MachineBaseline(3.0).start()
-    t0 = time.perf_counter()
-    parses = 0
-    while time.perf_counter() - t0 < 2.5:
-        json.loads(big)
-        parses += 1
+    quiet, quiet_machine = _window(client, 2.5, lambda: time.sleep(0.05))
+    loaded, machine = _window(client, 2.5, lambda: json.loads(big))
     # And the body through the service's door (refused at 413, unread).
     refused = client.post(
         "/api/trials", content=big.encode(), headers={"Content-Type": "application/json"}
     )
-    machine = baseline.result()
-    loop = client.get("/api/loop-stats").json()["loop"]
-    assert parses >= 1 and refused.status_code == 413
-    missed = loop["missed_ticks_since_reset"]
-    busy = missed - loop["missed_ticks_waiting_since_reset"]
-    assert loop["ticks_since_reset"] > 1000
-    assert busy == 0, loop
-    assert missed <= machine["missed_wakeups"] + MISSED_SLACK, (loop, machine)
+    assert refused.status_code == 413
+    missed = loaded["missed_ticks_since_reset"]
+    busy = missed - loaded["missed_ticks_waiting_since_reset"]
+    assert loaded["ticks_since_reset"] > 1000
+    assert busy == 0, loaded
+    # The issue's rule: no more than the same time without the load, plus what the
+    # machine itself missed meanwhile.
+    allowed = quiet["missed_ticks_since_reset"] + machine + MISSED_SLACK
+    assert missed <= allowed, (loaded, quiet, machine, quiet_machine)
 
 
 def test_estop_crosses_the_boundary_within_a_tick(client: TestClient) -> None:
