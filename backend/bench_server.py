@@ -270,15 +270,15 @@ def _one_trial(
         with load:
             if stressed:
                 time.sleep(1.0)  # every part of the load under way before the window opens
-            api.post("/api/loop-stats/reset").raise_for_status()
+            _retrying(lambda: api.post("/api/loop-stats/reset")).raise_for_status()
             baseline = MachineBaseline(seconds).start()
             what = "under the web side's load" if stressed else "without load"
             say(f"trial {trial_id} running for {seconds:g} s {what}, driven from the panel")
             t0 = time.monotonic()
             time.sleep(seconds)
-            stats = api.get("/api/loop-stats", timeout=60.0).json()
+            stats = _retrying(lambda: api.get("/api/loop-stats", timeout=60.0)).json()
             elapsed = time.monotonic() - t0
-            live = api.get("/api/state", timeout=60.0).json()
+            live = _retrying(lambda: api.get("/api/state", timeout=60.0)).json()
         machine = baseline.result()
         api.post("/api/trials/current/stop", json={"status": "ok"}).raise_for_status()
         for _ in range(100):
@@ -306,6 +306,15 @@ def _one_trial(
     if isinstance(load, WebStress):
         figures["stress"] = load.figures()
     return figures
+
+
+def _retrying(request: Callable[[], httpx.Response]) -> httpx.Response:
+    """``request()``, once more if the server had just closed the idle connection it reused
+    (under the stress the bench's own thread may sit longer than the keep-alive timeout)."""
+    try:
+        return request()
+    except httpx.RemoteProtocolError:
+        return request()
 
 
 def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
