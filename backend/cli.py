@@ -354,6 +354,10 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         input=args.input,
         rehearsal=args.rehearsal or None,
         rehearsal_speed=args.rehearsal_speed,
+        # A process of its own unless asked otherwise (flag, or SOALAB_CONTROL_PROCESS).
+        control_process=False
+        if args.control_in_process
+        else (None if "SOALAB_CONTROL_PROCESS" in os.environ else True),
     )
     if settings.robot == "gen3":
         from backend.robots.gen3 import load_kortex_api  # noqa: PLC0415
@@ -591,10 +595,21 @@ def _cmd_bench_cohort_tick(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench_serve(args: argparse.Namespace) -> int:
-    from backend.bench_server import bench_serve  # noqa: PLC0415
+    from backend.bench_server import bench_serve, side_by_side  # noqa: PLC0415
 
-    figures = bench_serve(args.seconds, progress=lambda msg: print(msg, flush=True))
-    _emit(figures, "bench serve", args.json)
+    figures = bench_serve(
+        args.seconds,
+        progress=lambda msg: print(msg, flush=True),
+        stress=args.stress,
+        export_samples=args.export_samples,
+        control_in_process=args.control_in_process,
+    )
+    if not args.stress:
+        _emit(figures, "bench serve", args.json)
+        return 0
+    side_by_side(figures, print)
+    if args.json:
+        print(json.dumps(figures, allow_nan=True))
     return 0
 
 
@@ -678,6 +693,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="X",
         help="with --rehearsal: run time X times faster than real time (1-20)",
+    )
+    serve.add_argument(
+        "--control-in-process",
+        action="store_true",
+        help="run the control loop in the web server's process (default: a process of its "
+        "own, so the web side's load cannot make it miss ticks)",
     )
     serve.set_defaults(func=_cmd_serve)
 
@@ -877,6 +898,23 @@ def build_parser() -> argparse.ArgumentParser:
         "serve", help="the running service with the panel and display open in Chromium"
     )
     bsrv.add_argument("--seconds", type=_positive(float), default=30.0)
+    bsrv.add_argument(
+        "--stress",
+        action="store_true",
+        help="run twice: as is, then under 80 MB bodies, a large export, 20 polling pages "
+        "and an API fuzzer; both side by side",
+    )
+    bsrv.add_argument(
+        "--export-samples",
+        type=_positive(int),
+        default=10_000_000,
+        help="with --stress: synthetic samples seeded into the database for the export",
+    )
+    bsrv.add_argument(
+        "--control-in-process",
+        action="store_true",
+        help="serve with the control loop in the web server's process (for comparison)",
+    )
     bsrv.add_argument("--json", action="store_true", help="last stdout line: one JSON object")
     bsrv.set_defaults(func=_cmd_bench_serve)
     blat = bench.add_parser(
