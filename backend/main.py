@@ -10,12 +10,13 @@ from pathlib import Path
 from typing import Any
 
 from fastapi import FastAPI
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
 
 from backend.api import routes, study, views, ws
 from backend.api.access import AccessPolicy, ExperimenterGate, LoopbackGuard
-from backend.api.limits import BodyLimit
+from backend.api.limits import BodyLimit, validation_error_handler
 from backend.config import Settings
 from backend.runtime import Runtime
 from backend.study.service import StudyError
@@ -87,6 +88,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(study.router)
     app.include_router(study.tablet)
     app.add_exception_handler(StudyError, study.study_error_handler)
+    app.add_exception_handler(RequestValidationError, validation_error_handler)
     # Outermost first at the door: the loopback guard, the secret, then the body's size.
     app.add_middleware(BodyLimit, max_bytes=settings.max_request_body_bytes)
     app.add_middleware(ExperimenterGate, policy=app.state.access)

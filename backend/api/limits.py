@@ -5,15 +5,22 @@ is above the cap without reading a byte of it, and stops one sent in chunks
 (no length given) as soon as the bytes received pass the cap: no route ever
 holds more than the cap in memory. ``MessageRate`` is a token bucket per
 WebSocket connection: a page may send ``rate_per_s`` messages a second on
-average, in bursts of up to one second's worth.
+average, in bursts of up to one second's worth. ``validation_error_handler``
+answers a body that fails validation with 422 and what was wrong even when the
+body held a value JSON cannot carry back (``NaN``, ``Infinity``, which Python's
+JSON reader accepts): FastAPI's own answer quotes the input and failed as a 500.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from typing import Any, Final
 
+from fastapi import Request
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException
 
@@ -115,3 +122,22 @@ class MessageRate:
             return False
         self.tokens -= 1.0
         return True
+
+
+def _json_safe(value: Any) -> Any:
+    """``value`` with every non-finite float written as text (``"NaN"``, ``"Infinity"``)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return repr(value).replace("inf", "Infinity").replace("nan", "NaN")
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_safe(v) for v in value]
+    return value
+
+
+async def validation_error_handler(request: Request, exc: Exception) -> JSONResponse:
+    """A request that failed validation: 422 with FastAPI's list of what was wrong."""
+    assert isinstance(exc, RequestValidationError)
+    return JSONResponse(
+        status_code=422, content={"detail": _json_safe(jsonable_encoder(exc.errors()))}
+    )

@@ -20,6 +20,7 @@ from backend.api.schemas import (
     Health,
     InputChoice,
     Login,
+    RowId,
     SceneReset,
     TrialCreate,
     TrialStarted,
@@ -163,7 +164,7 @@ def list_trials(
 
 
 @router.get("/trials/{trial_id}")
-def get_trial(trial_id: int, rt: RuntimeDep) -> dict[str, Any]:
+def get_trial(trial_id: RowId, rt: RuntimeDep) -> dict[str, Any]:
     """One trial with its metrics."""
     trial = rt.store.get_trial(trial_id)
     if trial is None:

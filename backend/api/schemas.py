@@ -6,11 +6,18 @@ silently ignored setting.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
+from fastapi import Path
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from backend.study.runner import SESSION_ACTIONS
+
+#: The largest row id the databases hold (SQLite's and PostgreSQL's 64-bit integers): a
+#: larger id cannot be looked up at all (the driver overflows), so it is refused (422).
+MAX_ROW_ID = 2**63 - 1
+#: A row id in a route's path (``/api/trials/{trial_id}``): 1 ... ``MAX_ROW_ID``.
+RowId = Annotated[int, Path(ge=1, le=MAX_ROW_ID, description="a row id: 1 to 2^63 - 1")]
 
 
 class Strict(BaseModel):
@@ -136,8 +143,8 @@ class ReplayOpen(Strict):
     @field_validator("trials")
     @classmethod
     def _distinct_positive(cls, trials: list[int]) -> list[int]:
-        if any(n < 1 for n in trials):
-            raise ValueError(f"trial ids are positive, got {trials}")
+        if any(not 1 <= n <= MAX_ROW_ID for n in trials):
+            raise ValueError(f"trial ids are positive, at most 2^63 - 1, got {trials}")
         if len(set(trials)) != len(trials):
             raise ValueError(f"two different trials side by side, got {trials}")
         return trials
@@ -146,7 +153,7 @@ class ReplayOpen(Strict):
 class SessionCreate(Strict):
     """Open a session for an enrolled participant."""
 
-    participant_id: int = Field(ge=1)
+    participant_id: int = Field(ge=1, le=MAX_ROW_ID)
 
 
 class SessionAction(Strict):

@@ -20,7 +20,13 @@ from fastapi.responses import JSONResponse
 
 from backend.api.access import bearer, require_experimenter
 from backend.api.routes import RuntimeDep
-from backend.api.schemas import ParticipantCreate, SessionAction, SessionCreate, TabletAnswers
+from backend.api.schemas import (
+    ParticipantCreate,
+    RowId,
+    SessionAction,
+    SessionCreate,
+    TabletAnswers,
+)
 from backend.config import is_loopback
 from backend.study.plan import PlanOptions
 from backend.study.service import StudyError
@@ -62,13 +68,13 @@ def participants(rt: RuntimeDep) -> list[dict[str, Any]]:
 
 
 @router.get("/participants/{participant_id}")
-def participant(participant_id: int, rt: RuntimeDep) -> dict[str, Any]:
+def participant(participant_id: RowId, rt: RuntimeDep) -> dict[str, Any]:
     """One participant."""
     return rt.study.participant(participant_id)
 
 
 @router.get("/participants/{participant_id}/plan")
-def participant_plan(participant_id: int, rt: RuntimeDep) -> dict[str, Any]:
+def participant_plan(participant_id: RowId, rt: RuntimeDep) -> dict[str, Any]:
     """A participant's whole stored plan, alphas included (for the protocol's records)."""
     return rt.study.plan(participant_id).to_json_dict()
 
@@ -86,13 +92,13 @@ def sessions(rt: RuntimeDep) -> list[dict[str, Any]]:
 
 
 @router.get("/sessions/{session_id}")
-def session(session_id: int, rt: RuntimeDep) -> dict[str, Any]:
+def session(session_id: RowId, rt: RuntimeDep) -> dict[str, Any]:
     """The session as the panel shows it: the step, what to do now, the tablet, the log."""
     return rt.study.view(session_id)
 
 
 @router.post("/sessions/{session_id}/actions")
-def act(session_id: int, body: SessionAction, rt: RuntimeDep) -> dict[str, Any]:
+def act(session_id: RowId, body: SessionAction, rt: RuntimeDep) -> dict[str, Any]:
     """Apply one of the runner's actions; 409 with the reason when it is not possible now."""
     return rt.study.act(
         session_id,
@@ -105,7 +111,7 @@ def act(session_id: int, body: SessionAction, rt: RuntimeDep) -> dict[str, Any]:
 
 
 @router.post("/sessions/{session_id}/tablet")
-def pair_tablet(session_id: int, request: Request, rt: RuntimeDep) -> dict[str, Any]:
+def pair_tablet(session_id: RowId, request: Request, rt: RuntimeDep) -> dict[str, Any]:
     """A new tablet token for the session, as a URL and its QR code (SVG)."""
     base = rt.settings.public_url or str(request.base_url)
     pairing = rt.study.pair_tablet(session_id, base)
@@ -129,14 +135,14 @@ TokenHeader = Annotated[str | None, Header(alias="authorization")]
 
 
 @tablet.get("/{session_id}/screen")
-def tablet_screen(session_id: int, rt: RuntimeDep, authorization: TokenHeader = None) -> Any:
+def tablet_screen(session_id: RowId, rt: RuntimeDep, authorization: TokenHeader = None) -> Any:
     """What the tablet shows now: one question set, or a neutral waiting screen."""
     return rt.study.tablet_screen(session_id, bearer(authorization))
 
 
 @tablet.post("/{session_id}/answers")
 def tablet_answers(
-    session_id: int, body: TabletAnswers, rt: RuntimeDep, authorization: TokenHeader = None
+    session_id: RowId, body: TabletAnswers, rt: RuntimeDep, authorization: TokenHeader = None
 ) -> dict[str, Any]:
     """Store one screen's answers; answered only once they are committed."""
     return rt.study.submit_answers(

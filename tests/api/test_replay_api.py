@@ -23,6 +23,7 @@ def test_no_replay_page_before_one_is_opened(client: TestClient):
         ([1, 2, 3], "at most 2"),
         ([4, 4], "two different trials"),
         ([0], "positive"),
+        ([2**63], "at most 2^63 - 1"),
     ],
 )
 def test_a_bad_request_is_refused_with_why(client: TestClient, trials, words):

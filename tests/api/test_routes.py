@@ -132,6 +132,32 @@ def test_unknown_trial_is_404(client: TestClient):
     assert client.get("/api/trials", params={"limit": 0}).status_code == 422
 
 
+@pytest.mark.parametrize(
+    ("path", "body", "where"),
+    [
+        ("/api/replay", '{"trials": NaN}', "trials"),
+        ("/api/replay", '{"trials": [Infinity]}', "trials"),
+        ("/api/sessions", '{"participant_id": -Infinity}', "participant_id"),
+        ("/api/trials", '{"task": "cylinder", "goal": NaN}', "goal"),
+    ],
+)
+def test_a_body_with_a_value_json_cannot_carry_is_a_422_that_says_where(
+    client: TestClient, path: str, body: str, where: str
+):
+    res = client.post(path, content=body, headers={"Content-Type": "application/json"})
+    assert res.status_code == 422, res.text
+    detail = res.json()["detail"]
+    assert any(where in err["loc"] for err in detail), detail
+
+
+def test_an_id_beyond_the_database_s_integers_is_refused_not_a_server_error(client: TestClient):
+    assert client.get(f"/api/trials/{2**63 - 1}").status_code == 404
+    res = client.get(f"/api/trials/{2**63}")
+    assert res.status_code == 422, res.text
+    assert "less than or equal to" in res.text
+    assert client.get("/api/trials/0").status_code == 422
+
+
 def test_estop_stops_and_blocks_trials(client: TestClient):
     ensure_idle(client)
     res = client.post("/api/trials", json={"task": "cylinder", "goal": "near"})

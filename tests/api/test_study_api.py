@@ -150,6 +150,8 @@ def test_participants_list_newest_first_with_sessions(client: TestClient):
 
 def test_unknown_participant(client: TestClient):
     refused(client.get("/api/participants/999999"), 404, "999999")
+    assert client.get(f"/api/participants/{2**63}").status_code == 422
+    assert client.get(f"/api/sessions/{2**63}").status_code == 422
     refused(client.get("/api/participants/999999/plan"), 404, "999999")
     assert client.get("/api/participants/abc").status_code == 422
 
