@@ -44,6 +44,9 @@ CHROMIUM_ARGS = [
     "--enable-unsafe-swiftshader",
 ]
 
+#: How much of the server's log a failed bench prints (lines).
+SERVER_LOG_TAIL_LINES = 60
+
 #: A joystick that keeps moving: the stick circles, the throttle (dial) sweeps.
 MOVING_PAD = """
 window.__pad = {
@@ -240,6 +243,13 @@ def bench_serve(
                 figures["stressed"]["stress"]["database_samples"] = seeded
             browser.close()
         return figures
+    except BaseException:
+        # The temporary folder goes below: what the server printed is the only clue left.
+        code = server.proc.poll()
+        tail = "\n".join(server.log().splitlines()[-SERVER_LOG_TAIL_LINES:])
+        how = "is still running" if code is None else f"exited with {code}"
+        print(f"bench serve failed; the server {how}; its log ends:\n{tail}", file=sys.stderr)
+        raise
     finally:
         code = server.stop()
         say(f"server stopped with status {code}")
