@@ -270,7 +270,11 @@ class Runtime:
         """Write every table as CSV with its codebook into ``out_dir``; row counts per file.
 
         ``files`` writes only those files (see ``backend.export.csv.export_study``).
+        The writer is flushed, then the files are written by a process of their own
+        (``backend.export.process``: the samples' reader must not share this process
+        with the writer's SQLite connection).
         """
-        from backend.export import export_store  # noqa: PLC0415
+        from backend.export.process import export_in_child  # noqa: PLC0415
 
-        return export_store(self.store, out_dir, files=files)
+        self.store.flush()
+        return export_in_child(self.settings.resolved_database_url, out_dir, files=files)

@@ -183,6 +183,9 @@ def export_study(
         name = engine.dialect.name
         if name == "sqlite":
             result.samples_route = "sqlite-adbc-arrow"
+            # ADBC reads with a SQLite library of its own: none of this process's sqlite3
+            # connections may be open meanwhile (see backend.export.process).
+            engine.dispose()
             return export_samples_sqlite(
                 _sqlite_path(engine),
                 path,

@@ -241,6 +241,7 @@ def export_study_parquet(
     def samples(p: Path) -> int:
         if engine.dialect.name == "sqlite":
             result.samples_route = "sqlite-adbc-arrow"
+            engine.dispose()  # no sqlite3 connection open beside ADBC's (backend.export.process)
             return _write_samples_sqlite(
                 _sqlite_path(engine), p, ids, workers, block_rows, in_flight_blocks=2 * workers
             )

@@ -4,8 +4,12 @@ from __future__ import annotations
 
 import gc
 import io
+import os
+import subprocess
+import sys
 import time
 import zipfile
+from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
@@ -234,3 +238,43 @@ def test_loop_stats_explain_missed_ticks_and_collections(client: TestClient):
     assert set(collections) == {"gen0", "gen1", "gen2"}
     assert collections["gen0"]["count"] >= 1
     assert all(g["max_ms"] <= g["total_ms"] for g in collections.values())
+
+
+#: A service in a fresh interpreter exports once and says whether ADBC was loaded there.
+_EXPORT_PROBE = """
+import io, sys, zipfile
+from pathlib import Path
+from fastapi.testclient import TestClient
+from backend.main import create_app
+from tests.api.conftest import make_settings
+
+if __name__ == "__main__":
+    settings = make_settings(Path(sys.argv[1]), control_process=False)
+    with TestClient(create_app(settings), base_url="http://127.0.0.1") as c:
+        res = c.get("/api/export")
+        assert res.status_code == 200, res.text
+        with zipfile.ZipFile(io.BytesIO(res.content)) as zf:
+            assert zf.read("samples.csv").decode().startswith("trial_id,tick,")
+    print("adbc loaded:", "adbc_driver_sqlite" in sys.modules)
+"""
+
+
+def test_the_service_exports_in_a_process_of_its_own(tmp_path: Path):
+    """The samples' reader (ADBC, a SQLite library of its own) never loads beside the writer.
+
+    Two copies of SQLite in one process drop each other's file locks, and the service's
+    writer holds the database open through sqlite3: the export runs in a child.
+    """
+    script = tmp_path / "probe.py"
+    script.write_text(_EXPORT_PROBE)
+    done = subprocess.run(
+        [sys.executable, str(script), str(tmp_path / "data")],
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=Path(__file__).resolve().parents[2],
+        env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])},
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "adbc loaded: False" in done.stdout, done.stdout
