@@ -317,6 +317,17 @@ class _Child:
         with contextlib.suppress(OSError, ValueError):
             self.send(reply)
 
+    def _settle(self, msg: tuple[Any, ...]) -> None:
+        """Answer the pending storage call a ``("store_reply", req, ok, value)`` is for."""
+        _, req, ok, value = msg
+        with self._pending_lock:
+            future = self._pending.pop(req, None)
+        if future is not None:
+            if ok:
+                future.set_result(value)
+            else:
+                future.set_exception(value)
+
     def receive(self) -> str:
         hub, service = self.hub, self.service
         assert hub is not None and service is not None
@@ -349,14 +360,7 @@ class _Child:
                             target=self.answer, args=(req, name, args, kwargs), daemon=True
                         ).start()
                 elif kind == "store_reply":
-                    _, req, ok, value = msg
-                    with self._pending_lock:
-                        future = self._pending.pop(req, None)
-                    if future is not None:
-                        if ok:
-                            future.set_result(value)
-                        else:
-                            future.set_exception(value)
+                    self._settle(msg)
                 elif kind == "shutdown":
                     return "asked to stop"
 
@@ -451,14 +455,7 @@ class _Child:
                 return
             for msg in messages:
                 if msg[0] == "store_reply":
-                    _, req, ok, value = msg
-                    with self._pending_lock:
-                        future = self._pending.pop(req, None)
-                    if future is not None:
-                        if ok:
-                            future.set_result(value)
-                        else:
-                            future.set_exception(value)
+                    self._settle(msg)
 
 
 def run_control_process(conn: Connection, cfg: ControlConfig) -> None:
