@@ -772,20 +772,30 @@ class CartesianVelocityController:
         and ``qdot`` and writes the arm's ``data.ctrl``. Returns ``v_commanded``
         (m/s, base frame, (3,); an internal buffer - copy it to keep it).
         """
+        # One array type for the kernels (a list or a strided view would compile anew).
+        return self.step_contiguous(
+            model, data, np.ascontiguousarray(v_ee_base, dtype=np.float64), dt
+        )
+
+    def step_contiguous(
+        self, model: mujoco.MjModel, data: mujoco.MjData, v_ee_base: FloatArray, dt: float
+    ) -> FloatArray:
+        """``step`` for a ``v_ee_base`` that is already a C-contiguous float64 (3,) array.
+
+        The twin's own buffers are: it saves the conversion a step would make.
+        """
         if dt != self._checked_dt:
             if dt * self._max_cap * self._inv_zone >= 1.0:
                 raise ValueError(f"dt={dt} s is too long for the joint-limit ramp")
             self._checked_dt = dt
-        # One array type for the kernels (a list or a strided view would compile anew).
-        v = np.ascontiguousarray(v_ee_base, dtype=np.float64)
         if data is not self._bound_to:
             self._bind(data)
         qm, vm, ctrl, xmat, xpos = self._bound
         par, st, wk, jac, err, merr = self._kernel_args
         mujoco.mj_jacSite(model, data, self._jacp, self._jacr, self._site_id)
-        _step_to_error(par, st, wk, qm, vm, xmat, xpos, jac, v, err, dt)
+        _step_to_error(par, st, wk, qm, vm, xmat, xpos, jac, v_ee_base, err, dt)
         mujoco.mj_mulM(model, data, merr, err)
-        _step_from_force(par, st, wk, qm, vm, ctrl, err, merr, v, dt)
+        _step_from_force(par, st, wk, qm, vm, ctrl, err, merr, v_ee_base, dt)
         return self.v_commanded
 
 

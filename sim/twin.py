@@ -39,6 +39,7 @@ GRIPPER_OPEN_CTRL = 0.0
 GRIPPER_CLOSED_CTRL = 255.0
 #: Finger pad collision boxes: half thickness (m), to turn pad centres into faces.
 _PAD_HALF_THICKNESS_M = 0.004
+_PAD_FACES_M = 2.0 * _PAD_HALF_THICKNESS_M
 _OBJ_SITE = mujoco.mjtObj.mjOBJ_SITE
 
 
@@ -96,6 +97,7 @@ class _Scene:
     # anew costs a view per read, several per control tick.
     tcp_xpos: FloatArray
     tcp_xmat: FloatArray
+    tcp_yaxis: FloatArray  # column 1 of tcp_xmat: the TCP's y (closing) axis
     arm_qpos: FloatArray
     arm_qvel: FloatArray
     left_pad_xpos: FloatArray
@@ -142,6 +144,7 @@ def _make_scene(model: mujoco.MjModel, controller_config: ControllerConfig) -> _
         tee_mocap=tee_mocap,
         tcp_xpos=data.site_xpos[site_id],
         tcp_xmat=data.site_xmat[site_id],
+        tcp_yaxis=data.site_xmat[site_id][1::3],
         arm_qpos=data.qpos[:7],
         arm_qvel=data.qvel[:7],
         left_pad_xpos=data.geom_xpos[left_pad1],
@@ -288,19 +291,54 @@ class Twin:
         gripper_opening m, tcp_velocity (3,) m/s)``: the same values as the single
         accessors, at a third of their combined cost.
         """
+        t, p, quat, q, dq, v, opening = self.read_tick()[:7]
+        return t, p, quat, q, dq, opening, v
+
+    def read_tick(
+        self,
+    ) -> tuple[
+        float,
+        FloatArray,
+        FloatArray,
+        FloatArray,
+        FloatArray,
+        FloatArray,
+        float,
+        GraspPhase,
+        bool | None,
+        bool | None,
+        FloatArray,
+        FloatArray,
+    ]:
+        """What a robot reading holds, in one call (copies), in ``RobotState``'s order.
+
+        ``(time s, tcp_position (3,), tcp_quaternion (4,), q (7,), dq (7,),
+        tcp_velocity (3,) m/s, gripper_opening m, grasp_phase, grasp_succeeded,
+        grasp_first_close, object_position (3,), object_quaternion (4,))``: the values
+        of the single accessors, without a Python call for each.
+        """
         s = self._s
-        d = s.data
         quat = np.empty(4)
         mujoco.mju_mat2Quat(quat, s.tcp_xmat)
-        mujoco.mj_objectVelocity(s.model, d, _OBJ_SITE, s.site_id, s.tcp_vel6, 0)
+        mujoco.mj_objectVelocity(s.model, s.data, _OBJ_SITE, s.site_id, s.tcp_vel6, 0)
+        # gripper_opening(), inlined
+        lx, ly, lz = s.left_pad_xpos.tolist()
+        rx, ry, rz = s.right_pad_xpos.tolist()
+        y0, y1, y2 = s.tcp_yaxis.tolist()
+        gap_along_y = (lx - rx) * y0 + (ly - ry) * y1 + (lz - rz) * y2
         return (
-            float(d.time),
+            float(s.data.time),
             s.tcp_xpos.copy(),
             quat,
             s.arm_qpos.copy(),
             s.arm_qvel.copy(),
-            self.gripper_opening(),
             s.tcp_vel_lin.copy(),
+            abs(gap_along_y) - _PAD_FACES_M,
+            self._grasp_phase,
+            self._grasp_succeeded,
+            self._grasp_first_close,
+            s.object_xpos.copy(),
+            s.object_xquat.copy(),
         )
 
     def tcp_velocity(self) -> FloatArray:
@@ -334,9 +372,9 @@ class Twin:
         s = self._s
         lx, ly, lz = s.left_pad_xpos.tolist()
         rx, ry, rz = s.right_pad_xpos.tolist()
-        m = s.tcp_xmat.tolist()  # row-major; column 1 = the TCP's y (closing) axis
-        gap_along_y = (lx - rx) * m[1] + (ly - ry) * m[4] + (lz - rz) * m[7]
-        return abs(gap_along_y) - 2.0 * _PAD_HALF_THICKNESS_M
+        y0, y1, y2 = s.tcp_yaxis.tolist()  # column 1 of the row-major xmat
+        gap_along_y = (lx - rx) * y0 + (ly - ry) * y1 + (lz - rz) * y2
+        return abs(gap_along_y) - _PAD_FACES_M
 
     def object_position(self) -> FloatArray:
         """Centre of the task's graspable object (m, base frame, (3,)); a copy."""
@@ -404,23 +442,25 @@ class Twin:
         (m/s, base frame), so the record shows the grasp's motion too.
         """
         n = self._substeps.get(dt) or self._count_substeps(dt)
-        if self._grasp_phase.running:
-            sent = self._zero3
-            for _ in range(n):
-                self._grasp_update()
-                v = self._grasp_v if self._grasp_phase.running else self._zero3
-                sent = self.ik_step(v)
-                self.physics_step()
-            return sent.copy()
-        v = self._v
-        v[:] = v_ee_base
-        if not math.isfinite(v[0] + v[1] + v[2]):
-            raise ValueError(f"v_ee_base must be finite, got {v_ee_base!r}")
         s = self._s
         m, d, controller, timestep = s.model, s.data, s.controller, self.timestep
         step1, step2 = mujoco.mj_step1, mujoco.mj_step2
+        if self._grasp_phase.running:
+            sent = self._zero3
+            for _ in range(n):  # == _grasp_update(); ik_step(v); physics_step(), inlined
+                self._grasp_update()
+                v = self._grasp_v if self._grasp_phase.running else self._zero3
+                sent = controller.step_contiguous(m, d, v, timestep)
+                step2(m, d)
+                step1(m, d)
+            return sent.copy()
+        v = self._v
+        v[:] = v_ee_base
+        x, y, z = v.tolist()
+        if not math.isfinite(x + y + z):
+            raise ValueError(f"v_ee_base must be finite, got {v_ee_base!r}")
         for _ in range(n):  # == ik_step(v); physics_step(), inlined
-            controller.step(m, d, v, timestep)
+            controller.step_contiguous(m, d, v, timestep)
             step2(m, d)
             step1(m, d)
         return controller.v_commanded.copy()
@@ -488,10 +528,11 @@ class Twin:
     def _servo(self, max_speed: float) -> float:
         """Set the grasp velocity towards ``_grasp_target``; returns the distance left (m)."""
         err = self._grasp_target - self._s.tcp_xpos
-        dist = float(np.sqrt(err @ err))
+        dist = math.sqrt(err @ err)
         v = self._grasp_v
-        np.multiply(err, self.grasp_config.position_gain_per_s, out=v)
-        speed = dist * self.grasp_config.position_gain_per_s
+        gain = self.grasp_config.position_gain_per_s
+        np.multiply(err, gain, out=v)
+        speed = dist * gain
         if speed > max_speed:
             v *= max_speed / speed
         return dist
@@ -501,7 +542,8 @@ class Twin:
         cfg = self.grasp_config
         s = self._s
         d = s.data
-        elapsed = self.time - self._phase_start_time
+        now = float(d.time)  # no time passes in here
+        elapsed = now - self._phase_start_time
         phase = self._grasp_phase
         if phase is GraspPhase.APPROACH:
             dist = self._servo(cfg.approach_speed_m_s)
@@ -522,11 +564,8 @@ class Twin:
             if self._hold_start_time is None and (
                 dist < cfg.arrive_tolerance_m or elapsed >= cfg.lift_timeout_s
             ):
-                self._hold_start_time = self.time
-            if (
-                self._hold_start_time is not None
-                and self.time - self._hold_start_time >= cfg.hold_s
-            ):
+                self._hold_start_time = now
+            if self._hold_start_time is not None and now - self._hold_start_time >= cfg.hold_s:
                 self._finish()
 
     def _finish(self) -> None:

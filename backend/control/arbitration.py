@@ -35,7 +35,9 @@ Vec3 = tuple[float, float, float]
 
 #: Below this norm a blended direction counts as zero (the two units cancel).
 DIRECTION_EPS = 1e-9
-_ZERO: Vec3 = (0.0, 0.0, 0.0)
+#: The zero command every function here returns (one object: a caller may test ``is``).
+ZERO_VEC: Vec3 = (0.0, 0.0, 0.0)
+_ZERO = ZERO_VEC
 
 
 def as_vec3(name: str, v: npt.ArrayLike) -> Vec3:

@@ -29,6 +29,7 @@ import numpy as np
 import numpy.typing as npt
 
 from backend.control.arbitration import (
+    ZERO_VEC,
     Vec3,
     agency_cap_alpha3,
     arbitrate3,
@@ -67,7 +68,9 @@ log = logging.getLogger(__name__)
 FloatArray = npt.NDArray[np.float64]
 _ZERO3 = np.zeros(3)
 _ZERO3.flags.writeable = False
-_ZERO_VEC: Vec3 = (0.0, 0.0, 0.0)
+# The arbitration's own zero: a zero command is then the same object all the way through,
+# and its sample shares the read-only zero array instead of making one each tick.
+_ZERO_VEC: Vec3 = ZERO_VEC
 #: Each grasp phase's plain string (an enum's ``.value`` is a descriptor call, at 500 Hz).
 _PHASE_VALUE: dict[GraspPhase, str] = {phase: phase.value for phase in GraspPhase}
 
@@ -505,7 +508,7 @@ class ControlLoop:
         # A button held down across the start does not start a grasp: only a new press.
         press = grasp_down and not self._grasp_was_down and not holding
         self._grasp_was_down = grasp_down
-        a_out_arr = np.array(a_out)
+        a_out_arr = _ZERO3 if a_out is _ZERO_VEC else np.array(a_out)
         t2 = time.perf_counter_ns()
 
         if press and not grasping and not invalid_state:
@@ -534,7 +537,7 @@ class ControlLoop:
             grasp_button=grasp_down,
             input_age=input_age,
             a_user=a_user_arr,
-            a_robot=np.array(a_robot),
+            a_robot=_ZERO3 if a_robot is _ZERO_VEC else np.array(a_robot),
             a_out=a_out_arr,
             v_sent=v_sent,
             v_measured=state.v_tcp_base,
@@ -621,6 +624,8 @@ class ControlLoop:
         # system call, about a microsecond, every tick). Then the CPU and wall time are those
         # since the last reading (the run's start, or the last late tick).
         every_tick = not isinstance(clock, SimulatedClock)
+        # A plain simulated clock (not a subclass with a sleep of its own) is moved here.
+        simulated = clock if type(clock) is SimulatedClock else None
         wall, cpu = wall_prev, cpu_prev
         try:
             while not self._stop.is_set():
@@ -629,8 +634,11 @@ class ControlLoop:
                 if n >= n_window:
                     break
                 deadline = start + n * period
-                clock.sleep_until(deadline)
-                t = clock.now()
+                if simulated is not None:  # SimulatedClock.sleep_until and now(), inlined
+                    t = simulated._now = max(simulated._now, deadline)
+                else:
+                    clock.sleep_until(deadline)
+                    t = clock.now()
                 if every_tick:
                     wall, cpu = time.perf_counter(), time.thread_time()
                 late = t - deadline

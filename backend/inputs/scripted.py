@@ -21,6 +21,7 @@ from backend.inputs.joystick import DEFAULT_DEADZONE, velocity_to_joystick
 from backend.inputs.state import InputState
 
 FloatArray = npt.NDArray[np.float64]
+_FLOAT64 = np.dtype(np.float64)
 
 
 @dataclass(frozen=True)
@@ -140,21 +141,23 @@ class ScriptedParticipant:
         ``grasp_phase`` is the arm's grasp phase (``Sample.grasp_phase``); None when
         the caller does not report it.
         """
-        if self._seen_t and t <= self._seen_t[-1]:
+        seen_t = self._seen_t
+        if seen_t and t <= seen_t[-1]:
             return
         if grasp_phase is not None and grasp_phase != "idle" and self._grasp_seen_t is None:
             self._grasp_seen_t = t
-        self._seen_t.append(t)
+        seen_t.append(t)
         # Samples hand over their own copy of the position; anything else is copied here.
-        if isinstance(p_tcp_base, np.ndarray) and p_tcp_base.dtype == np.float64:
+        if type(p_tcp_base) is np.ndarray and p_tcp_base.dtype is _FLOAT64:
             self._seen_p.append(p_tcp_base)
         else:
             self._seen_p.append(np.array(p_tcp_base, dtype=float))
         # Forget what is older than the delay needs (keep memory flat on long runs).
-        horizon = t - 2.0 * self.profile.reaction_delay_s - 1.0
-        if self._seen_t[0] < horizon and len(self._seen_t) > 1024:
-            cut = bisect.bisect_left(self._seen_t, horizon)
-            del self._seen_t[:cut], self._seen_p[:cut]
+        if len(seen_t) > 1024:
+            horizon = t - 2.0 * self.profile.reaction_delay_s - 1.0
+            if seen_t[0] < horizon:
+                cut = bisect.bisect_left(seen_t, horizon)
+                del seen_t[:cut], self._seen_p[:cut]
 
     def read(self, now: float) -> InputState | None:
         """The stick and dial at loop time ``now`` (s)."""

@@ -46,23 +46,26 @@ class TwinRobot(Robot):
     def _reset(self, task: str, goal: str) -> None:
         self.twin.reset(task, goal)
 
+    # The two calls of every control tick, without the base class's extra layer (and the
+    # ``twin`` property): the same connection check, then straight to the simulation.
+    def read_state(self) -> RobotState:
+        """The robot's current state (see ``Robot.read_state``)."""
+        twin = self._twin
+        if twin is None or not self._connected:
+            self._require_connection("read_state")
+            twin = self.twin
+        return RobotState(*twin.read_tick())
+
+    def command_velocity(self, v_ee_base: FloatArray, dt: float) -> FloatArray:
+        """Step the twin with ``v_ee_base`` for ``dt`` (see ``Robot.command_velocity``)."""
+        twin = self._twin
+        if twin is None or not self._connected:
+            self._require_connection("command_velocity")
+            twin = self.twin
+        return twin.step(v_ee_base, dt)
+
     def _read_state(self) -> RobotState:
-        twin = self.twin
-        t, p_tcp, quat_tcp, q, dq, opening, v_tcp = twin.read_all()
-        return RobotState(
-            t,
-            p_tcp,
-            quat_tcp,
-            q,
-            dq,
-            v_tcp,
-            opening,
-            twin.grasp_phase,
-            twin.grasp_succeeded,
-            twin.grasp_first_close,
-            twin.object_position(),
-            twin.object_quaternion(),
-        )
+        return RobotState(*self.twin.read_tick())
 
     def _read_scene(self) -> ScenePoses:
         return self.twin.read_scene()
