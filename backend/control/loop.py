@@ -21,7 +21,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, MutableSequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from functools import cached_property
 from typing import Protocol
 
@@ -71,6 +71,46 @@ _ZERO3.flags.writeable = False
 # The arbitration's own zero: a zero command is then the same object all the way through,
 # and its sample shares the read-only zero array instead of making one each tick.
 _ZERO_VEC: Vec3 = ZERO_VEC
+#: The order in which the tick passes ``Sample``'s fields (positionally, for speed).
+_SAMPLE_FIELDS: tuple[str, ...] = (
+    "tick",
+    "t",
+    "alpha",
+    "joy_x",
+    "joy_y",
+    "joy_twist",
+    "grasp_button",
+    "input_age",
+    "a_user",
+    "a_robot",
+    "a_out",
+    "v_sent",
+    "v_measured",
+    "theta_d",
+    "p_tcp",
+    "quat_tcp",
+    "q",
+    "dq",
+    "gripper_opening",
+    "grasp_phase",
+    "stale_input",
+    "speed_limited",
+    "workspace_limited",
+    "goal_limited",
+    "estop",
+    "before_start",
+    "alpha_used",
+    "alpha_capped",
+    "goal_posterior",
+    "goal_inferred",
+    "p_object",
+    "quat_object",
+)
+if tuple(f.name for f in fields(Sample)) != _SAMPLE_FIELDS:
+    raise ImportError(
+        "backend.control.sample.Sample's fields are not those the control tick passes "
+        f"in order: {_SAMPLE_FIELDS}; update ControlLoop.tick and _SAMPLE_FIELDS"
+    )
 #: Each grasp phase's plain string (an enum's ``.value`` is a descriptor call, at 500 Hz).
 _PHASE_VALUE: dict[GraspPhase, str] = {phase: phase.value for phase in GraspPhase}
 
@@ -527,39 +567,41 @@ class ControlLoop:
             v_sent = self.robot.command_velocity(a_out_arr, cfg.period_s)
         t3 = time.perf_counter_ns()
 
+        # Positional: a keyword call of the 32 fields costs three times as much (checked
+        # against Sample's field order at import, see _SAMPLE_FIELDS).
         sample = Sample(
-            tick=self._tick,
-            t=t,
-            alpha=alpha,
-            joy_x=0.0 if inp is None else inp.x,
-            joy_y=0.0 if inp is None else inp.y,
-            joy_twist=0.0 if inp is None else inp.twist,
-            grasp_button=grasp_down,
-            input_age=input_age,
-            a_user=a_user_arr,
-            a_robot=_ZERO3 if a_robot is _ZERO_VEC else np.array(a_robot),
-            a_out=a_out_arr,
-            v_sent=v_sent,
-            v_measured=state.v_tcp_base,
-            theta_d=disagreement_angle3(a_out, a_user),
-            p_tcp=state.p_tcp,
-            quat_tcp=state.quat_tcp,
-            q=state.q,
-            dq=state.dq,
-            gripper_opening=state.gripper_opening,
-            grasp_phase=_PHASE_VALUE[state.grasp_phase],
-            stale_input=stale,
-            speed_limited=speed_limited,
-            workspace_limited=workspace_limited,
-            goal_limited=goal_limited,
-            estop=halted,
-            before_start=holding,
-            alpha_used=alpha_used,
-            alpha_capped=alpha_capped,
-            goal_posterior=self._goal_posterior,
-            goal_inferred=goal_index,
-            p_object=state.p_object,
-            quat_object=state.quat_object,
+            self._tick,  # tick
+            t,  # t
+            alpha,  # alpha
+            0.0 if inp is None else inp.x,  # joy_x
+            0.0 if inp is None else inp.y,  # joy_y
+            0.0 if inp is None else inp.twist,  # joy_twist
+            grasp_down,  # grasp_button
+            input_age,  # input_age
+            a_user_arr,  # a_user
+            _ZERO3 if a_robot is _ZERO_VEC else np.array(a_robot),  # a_robot
+            a_out_arr,  # a_out
+            v_sent,  # v_sent
+            state.v_tcp_base,  # v_measured
+            disagreement_angle3(a_out, a_user),  # theta_d
+            state.p_tcp,  # p_tcp
+            state.quat_tcp,  # quat_tcp
+            state.q,  # q
+            state.dq,  # dq
+            state.gripper_opening,  # gripper_opening
+            _PHASE_VALUE[state.grasp_phase],  # grasp_phase
+            stale,  # stale_input
+            speed_limited,  # speed_limited
+            workspace_limited,  # workspace_limited
+            goal_limited,  # goal_limited
+            halted,  # estop
+            holding,  # before_start
+            alpha_used,  # alpha_used
+            alpha_capped,  # alpha_capped
+            self._goal_posterior,  # goal_posterior
+            goal_index,  # goal_inferred
+            state.p_object,  # p_object
+            state.quat_object,  # quat_object
         )
         self.recorder.append(sample)
         self.latest = sample

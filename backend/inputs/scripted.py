@@ -116,7 +116,7 @@ class ScriptedParticipant:
         self._seen_p: list[FloatArray] = []
         self._state: InputState | None = None
         self._next_update = start_t
-        self._noise = np.zeros(3)
+        self._noise = (0.0, 0.0, 0.0)
         self._speed = self._draw_speed()
         self._next_speed_change = start_t + self.profile.speed_period_s
         self._alpha = self.profile.dial.initial_alpha
@@ -182,10 +182,12 @@ class ScriptedParticipant:
         prof = self.profile
         dt = 1.0 / prof.update_rate_hz
         # Smooth direction perturbation: an Ornstein-Uhlenbeck process.
+        # (On floats: the same operations as on 3-vectors, without numpy's per-call cost.)
         decay = math.exp(-dt / prof.noise_tau_s)
-        self._noise = decay * self._noise + prof.direction_noise * math.sqrt(
-            1.0 - decay * decay
-        ) * self._rng.standard_normal(3)
+        kick = prof.direction_noise * math.sqrt(1.0 - decay * decay)
+        r0, r1, r2 = self._rng.standard_normal(3).tolist()
+        n0, n1, n2 = self._noise
+        self._noise = (decay * n0 + kick * r0, decay * n1 + kick * r1, decay * n2 + kick * r2)
         if t >= self._next_speed_change:
             self._speed = self._draw_speed()
             self._next_speed_change += prof.speed_period_s
@@ -199,17 +201,24 @@ class ScriptedParticipant:
         pressing = self._pressed_at is not None and t - self._pressed_at < prof.press_duration_s
         if p is not None and self._pressed_at is None:
             to_goal = self.p_goal - p
-            dist = float(np.linalg.norm(to_goal))
+            dist = math.sqrt(to_goal.dot(to_goal))  # == np.linalg.norm(to_goal)
             if dist <= prof.grasp_distance_m:
                 self._pressed_at = t
                 pressing = True
             else:
-                direction = to_goal / dist + self._noise
-                direction /= float(np.linalg.norm(direction))
+                g0, g1, g2 = to_goal.tolist()
+                n0, n1, n2 = self._noise
+                e0, e1, e2 = g0 / dist + n0, g1 / dist + n1, g2 / dist + n2
+                direction = np.array((e0, e1, e2))
+                norm = math.sqrt(direction.dot(direction))  # == np.linalg.norm(direction)
                 fraction = self._speed * min(1.0, dist / prof.slowdown_radius_m)
                 fraction = max(fraction, prof.min_speed_fraction)
+                d0, d1, d2 = e0 / norm, e1 / norm, e2 / norm
+                v_max = prof.v_max
                 axes = velocity_to_joystick(
-                    direction * fraction * prof.v_max, v_max=prof.v_max, deadzone=prof.deadzone
+                    (d0 * fraction * v_max, d1 * fraction * v_max, d2 * fraction * v_max),
+                    v_max=v_max,
+                    deadzone=prof.deadzone,
                 )
         return InputState(
             x=axes[0], y=axes[1], twist=axes[2], grasp=pressing, alpha=self._alpha, t_read=t
