@@ -90,9 +90,10 @@ import logging
 import math
 import os
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, cast
 
 
 def _numba_cache_dir() -> str | None:
@@ -570,6 +571,31 @@ def _step_from_force(
 
 
 _kernels_loaded = False
+#: The numba type of the vectors a step passes its kernels.
+_F64_VECTOR = numba.typeof(np.zeros(3))
+
+
+def _entry_point(kernel: Any, *args: object) -> Callable[..., None]:
+    """The compiled function behind ``kernel`` for the types of ``args``, or ``kernel``.
+
+    Called directly, it skips the dispatcher's resolution of the arguments' types (a
+    third of a kernel call's cost), and it checks nothing: a caller must pass exactly
+    these types. Without it (another numba), the dispatcher itself.
+    """
+    try:
+        entry: Callable[..., None] = kernel.overloads[
+            tuple(numba.typeof(a) for a in args)
+        ].entry_point
+    except (AttributeError, KeyError, TypeError):
+        return cast("Callable[..., None]", kernel)
+    return entry
+
+
+#: The kernels as the controller's step calls them: their compiled functions for the step's
+#: argument types (C-contiguous float64 arrays, 2-D for the Jacobian, and a float), set by
+#: ``load_kernels``.
+_step_to_error_fast: Callable[..., None] = _step_to_error
+_step_from_force_fast: Callable[..., None] = _step_from_force
 
 
 def load_kernels() -> None:
@@ -578,7 +604,7 @@ def load_kernels() -> None:
     Done once per process when the first controller is made, so that its cost (about
     1.5 CPU s from the cache) falls on the set-up and not on a control tick.
     """
-    global _kernels_loaded  # noqa: PLW0603
+    global _kernels_loaded, _step_to_error_fast, _step_from_force_fast  # noqa: PLW0603
     if _kernels_loaded:
         return
     par = np.zeros(_P_SIZE)
@@ -589,8 +615,12 @@ def load_kernels() -> None:
     jac = np.zeros((6, 7))
     jac[:, :6] = np.eye(6)
     x7, v3, xmat = np.zeros(7), np.zeros(3), np.eye(3).reshape(-1)
-    _step_to_error(par, st, wk, x7, x7, xmat, v3, jac, v3, np.zeros(7), 0.002)
-    _step_from_force(par, st, wk, x7, x7, np.zeros(7), x7, x7, v3, 0.002)
+    args1 = (par, st, wk, x7, x7, xmat, v3, jac, v3, np.zeros(7), 0.002)
+    args2 = (par, st, wk, x7, x7, np.zeros(7), x7, x7, v3, 0.002)
+    _step_to_error(*args1)
+    _step_from_force(*args2)
+    _step_to_error_fast = _entry_point(_step_to_error, *args1)
+    _step_from_force_fast = _entry_point(_step_from_force, *args2)
     _kernels_loaded = True
 
 
@@ -754,13 +784,17 @@ class CartesianVelocityController:
     def _bind(self, data: mujoco.MjData) -> None:
         """Make the views into ``data`` a step passes on (once per ``data``)."""
         sid = self._site_id
-        self._bound = (
+        bound = (
             data.qpos[:7],
             data.qvel[:7],
             data.ctrl[:7],
             data.site_xmat[sid],
             data.site_xpos[sid],
         )
+        # The kernels are called without their dispatcher: only the type they were built for.
+        if any(numba.typeof(a) != _F64_VECTOR for a in bound):
+            raise TypeError("MjData's arrays are not C-contiguous float64 vectors")
+        self._bound = bound
         self._bound_to = data
 
     def step(
@@ -773,16 +807,19 @@ class CartesianVelocityController:
         (m/s, base frame, (3,); an internal buffer - copy it to keep it).
         """
         # One array type for the kernels (a list or a strided view would compile anew).
-        return self.step_contiguous(
-            model, data, np.ascontiguousarray(v_ee_base, dtype=np.float64), dt
-        )
+        v = np.ascontiguousarray(v_ee_base, dtype=np.float64)
+        if v.shape != (3,) or not v.flags.aligned:
+            raise ValueError(f"v_ee_base must be a 3-vector, got shape {v.shape}")
+        return self.step_contiguous(model, data, v, dt)
 
     def step_contiguous(
         self, model: mujoco.MjModel, data: mujoco.MjData, v_ee_base: FloatArray, dt: float
     ) -> FloatArray:
         """``step`` for a ``v_ee_base`` that is already a C-contiguous float64 (3,) array.
 
-        The twin's own buffers are: it saves the conversion a step would make.
+        The twin's own buffers are: it saves the conversion a step would make. Nothing
+        checks the array (the kernels are called without their dispatcher): pass only
+        such an array.
         """
         if dt != self._checked_dt:
             if dt * self._max_cap * self._inv_zone >= 1.0:
@@ -793,9 +830,9 @@ class CartesianVelocityController:
         qm, vm, ctrl, xmat, xpos = self._bound
         par, st, wk, jac, err, merr = self._kernel_args
         mujoco.mj_jacSite(model, data, self._jacp, self._jacr, self._site_id)
-        _step_to_error(par, st, wk, qm, vm, xmat, xpos, jac, v_ee_base, err, dt)
+        _step_to_error_fast(par, st, wk, qm, vm, xmat, xpos, jac, v_ee_base, err, dt)
         mujoco.mj_mulM(model, data, merr, err)
-        _step_from_force(par, st, wk, qm, vm, ctrl, err, merr, v_ee_base, dt)
+        _step_from_force_fast(par, st, wk, qm, vm, ctrl, err, merr, v_ee_base, dt)
         return self.v_commanded
 
 
