@@ -529,12 +529,16 @@ class Twin:
         """Set the grasp velocity towards ``_grasp_target``; returns the distance left (m)."""
         err = self._grasp_target - self._s.tcp_xpos
         dist = math.sqrt(err @ err)
-        v = self._grasp_v
         gain = self.grasp_config.position_gain_per_s
-        np.multiply(err, gain, out=v)
+        # err * gain, scaled to max_speed: on floats, the same products as numpy's
+        ex, ey, ez = err.tolist()
+        vx, vy, vz = ex * gain, ey * gain, ez * gain
         speed = dist * gain
         if speed > max_speed:
-            v *= max_speed / speed
+            f = max_speed / speed
+            vx, vy, vz = vx * f, vy * f, vz * f
+        v = self._grasp_v
+        v[0], v[1], v[2] = vx, vy, vz
         return dist
 
     def _grasp_update(self) -> None:
