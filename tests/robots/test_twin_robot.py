@@ -23,6 +23,16 @@ def test_every_call_needs_a_connection():
     robot.disconnect()  # idempotent, no error
 
 
+def test_a_disconnected_robot_refuses_the_tick_calls():
+    robot = TwinRobot()
+    robot.connect()
+    robot.read_state()
+    robot.disconnect()
+    for call in (robot.read_state, lambda: robot.command_velocity(np.zeros(3), 0.002)):
+        with pytest.raises(RobotNotConnectedError, match="connect"):
+            call()
+
+
 @pytest.mark.parametrize("rate", [333.0, 0.0, -5.0, 1000.0])
 def test_rate_must_divide_the_physics_rate(rate: float):
     with pytest.raises(ValueError, match="physics rate"):

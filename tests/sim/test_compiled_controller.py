@@ -223,3 +223,31 @@ def test_a_view_or_list_command_matches_an_array_command(twin: Twin) -> None:
     # ... through the one compiled version of each kernel (none compiled at a tick)
     assert len(cartesian._step_to_error.signatures) == 1
     assert len(cartesian._step_from_force.signatures) == 1
+
+
+def test_step_refuses_a_velocity_that_is_not_a_3_vector(twin: Twin) -> None:
+    c, m, d = twin.controller, twin.model, twin.data
+    for bad in (np.zeros((1, 3)), np.zeros(4), [[0.0, 0.0, 0.0]]):
+        with pytest.raises(ValueError, match="3-vector"):
+            c.step(m, d, bad, DT)  # type: ignore[arg-type]
+
+
+def test_the_step_calls_the_compiled_kernels_it_was_built_for(twin: Twin) -> None:
+    """The step skips numba's dispatcher: the direct calls compute what the dispatcher's do."""
+    assert cartesian._step_to_error_fast is not cartesian._step_to_error
+    assert cartesian._step_from_force_fast is not cartesian._step_from_force
+    twin.reset("cylinder", "far")
+    c, m, d = twin.controller, twin.model, twin.data
+    st0 = c._st.copy()
+    c.step(m, d, np.array([0.05, -0.02, 0.01]), DT)
+    direct_st, direct_ctrl = c._st.copy(), d.ctrl[:7].copy()
+    c._st[:] = st0
+    qm, vm, ctrl, xmat, xpos = c._bound
+    par, st, wk, jac, err, merr = c._kernel_args
+    v = np.array([0.05, -0.02, 0.01])
+    mujoco.mj_jacSite(m, d, c._jacp, c._jacr, c._site_id)
+    cartesian._step_to_error(par, st, wk, qm, vm, xmat, xpos, jac, v, err, DT)
+    mujoco.mj_mulM(m, d, merr, err)
+    cartesian._step_from_force(par, st, wk, qm, vm, ctrl, err, merr, v, DT)
+    assert c._st.tobytes() == direct_st.tobytes()
+    assert d.ctrl[:7].tobytes() == direct_ctrl.tobytes()
