@@ -21,7 +21,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, MutableSequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from functools import cached_property
 from typing import Protocol
 
@@ -29,6 +29,7 @@ import numpy as np
 import numpy.typing as npt
 
 from backend.control.arbitration import (
+    ZERO_VEC,
     Vec3,
     agency_cap_alpha3,
     arbitrate3,
@@ -67,7 +68,49 @@ log = logging.getLogger(__name__)
 FloatArray = npt.NDArray[np.float64]
 _ZERO3 = np.zeros(3)
 _ZERO3.flags.writeable = False
-_ZERO_VEC: Vec3 = (0.0, 0.0, 0.0)
+# The arbitration's own zero: a zero command is then the same object all the way through,
+# and its sample shares the read-only zero array instead of making one each tick.
+_ZERO_VEC: Vec3 = ZERO_VEC
+#: The order in which the tick passes ``Sample``'s fields (positionally, for speed).
+_SAMPLE_FIELDS: tuple[str, ...] = (
+    "tick",
+    "t",
+    "alpha",
+    "joy_x",
+    "joy_y",
+    "joy_twist",
+    "grasp_button",
+    "input_age",
+    "a_user",
+    "a_robot",
+    "a_out",
+    "v_sent",
+    "v_measured",
+    "theta_d",
+    "p_tcp",
+    "quat_tcp",
+    "q",
+    "dq",
+    "gripper_opening",
+    "grasp_phase",
+    "stale_input",
+    "speed_limited",
+    "workspace_limited",
+    "goal_limited",
+    "estop",
+    "before_start",
+    "alpha_used",
+    "alpha_capped",
+    "goal_posterior",
+    "goal_inferred",
+    "p_object",
+    "quat_object",
+)
+if tuple(f.name for f in fields(Sample)) != _SAMPLE_FIELDS:
+    raise ImportError(
+        "backend.control.sample.Sample's fields are not those the control tick passes "
+        f"in order: {_SAMPLE_FIELDS}; update ControlLoop.tick and _SAMPLE_FIELDS"
+    )
 #: Each grasp phase's plain string (an enum's ``.value`` is a descriptor call, at 500 Hz).
 _PHASE_VALUE: dict[GraspPhase, str] = {phase: phase.value for phase in GraspPhase}
 
@@ -505,7 +548,7 @@ class ControlLoop:
         # A button held down across the start does not start a grasp: only a new press.
         press = grasp_down and not self._grasp_was_down and not holding
         self._grasp_was_down = grasp_down
-        a_out_arr = np.array(a_out)
+        a_out_arr = _ZERO3 if a_out is _ZERO_VEC else np.array(a_out)
         t2 = time.perf_counter_ns()
 
         if press and not grasping and not invalid_state:
@@ -524,39 +567,41 @@ class ControlLoop:
             v_sent = self.robot.command_velocity(a_out_arr, cfg.period_s)
         t3 = time.perf_counter_ns()
 
+        # Positional: a keyword call of the 32 fields costs three times as much (checked
+        # against Sample's field order at import, see _SAMPLE_FIELDS).
         sample = Sample(
-            tick=self._tick,
-            t=t,
-            alpha=alpha,
-            joy_x=0.0 if inp is None else inp.x,
-            joy_y=0.0 if inp is None else inp.y,
-            joy_twist=0.0 if inp is None else inp.twist,
-            grasp_button=grasp_down,
-            input_age=input_age,
-            a_user=a_user_arr,
-            a_robot=np.array(a_robot),
-            a_out=a_out_arr,
-            v_sent=v_sent,
-            v_measured=state.v_tcp_base,
-            theta_d=disagreement_angle3(a_out, a_user),
-            p_tcp=state.p_tcp,
-            quat_tcp=state.quat_tcp,
-            q=state.q,
-            dq=state.dq,
-            gripper_opening=state.gripper_opening,
-            grasp_phase=_PHASE_VALUE[state.grasp_phase],
-            stale_input=stale,
-            speed_limited=speed_limited,
-            workspace_limited=workspace_limited,
-            goal_limited=goal_limited,
-            estop=halted,
-            before_start=holding,
-            alpha_used=alpha_used,
-            alpha_capped=alpha_capped,
-            goal_posterior=self._goal_posterior,
-            goal_inferred=goal_index,
-            p_object=state.p_object,
-            quat_object=state.quat_object,
+            self._tick,  # tick
+            t,  # t
+            alpha,  # alpha
+            0.0 if inp is None else inp.x,  # joy_x
+            0.0 if inp is None else inp.y,  # joy_y
+            0.0 if inp is None else inp.twist,  # joy_twist
+            grasp_down,  # grasp_button
+            input_age,  # input_age
+            a_user_arr,  # a_user
+            _ZERO3 if a_robot is _ZERO_VEC else np.array(a_robot),  # a_robot
+            a_out_arr,  # a_out
+            v_sent,  # v_sent
+            state.v_tcp_base,  # v_measured
+            disagreement_angle3(a_out, a_user),  # theta_d
+            state.p_tcp,  # p_tcp
+            state.quat_tcp,  # quat_tcp
+            state.q,  # q
+            state.dq,  # dq
+            state.gripper_opening,  # gripper_opening
+            _PHASE_VALUE[state.grasp_phase],  # grasp_phase
+            stale,  # stale_input
+            speed_limited,  # speed_limited
+            workspace_limited,  # workspace_limited
+            goal_limited,  # goal_limited
+            halted,  # estop
+            holding,  # before_start
+            alpha_used,  # alpha_used
+            alpha_capped,  # alpha_capped
+            self._goal_posterior,  # goal_posterior
+            goal_index,  # goal_inferred
+            state.p_object,  # p_object
+            state.quat_object,  # quat_object
         )
         self.recorder.append(sample)
         self.latest = sample
@@ -621,6 +666,8 @@ class ControlLoop:
         # system call, about a microsecond, every tick). Then the CPU and wall time are those
         # since the last reading (the run's start, or the last late tick).
         every_tick = not isinstance(clock, SimulatedClock)
+        # A plain simulated clock (not a subclass with a sleep of its own) is moved here.
+        simulated = clock if type(clock) is SimulatedClock else None
         wall, cpu = wall_prev, cpu_prev
         try:
             while not self._stop.is_set():
@@ -629,8 +676,11 @@ class ControlLoop:
                 if n >= n_window:
                     break
                 deadline = start + n * period
-                clock.sleep_until(deadline)
-                t = clock.now()
+                if simulated is not None:  # SimulatedClock.sleep_until and now(), inlined
+                    t = simulated._now = max(simulated._now, deadline)
+                else:
+                    clock.sleep_until(deadline)
+                    t = clock.now()
                 if every_tick:
                     wall, cpu = time.perf_counter(), time.thread_time()
                 late = t - deadline
