@@ -42,6 +42,7 @@ import time
 from collections import deque
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from itertools import groupby
 from typing import Any, Literal
 
 from sqlalchemy import Boolean, Double, Engine, Integer, String, insert
@@ -50,7 +51,7 @@ from sqlalchemy.exc import DataError, DBAPIError, IntegrityError, StatementError
 
 from backend.control.sample import Sample
 from backend.storage.models import SAMPLE_COLUMNS, Event, SampleRow
-from backend.storage.rows import BOOL_FLAGS, INT_FLAGS, sample_row
+from backend.storage.rows import BOOL_FLAGS, INT_FLAGS, sample_rows
 from backend.vocabulary import EventKind, checked
 
 log = logging.getLogger(__name__)
@@ -356,36 +357,56 @@ class SampleWriter:
         events: list[dict[str, Any]] = []
         markers: list[threading.Event] = []
         flags = self._flags
-        for item in items:
-            if type(item) is tuple:
-                try:
-                    rows.append(sample_row(item[0], item[1], flags))
-                except Exception as exc:
-                    self._rejected += 1
-                    log.error("rejected a malformed sample of trial %s: %r", item[0], exc)
-            elif type(item) is _EventItem:
-                events.append(item.values)
+        max_batch = self.max_batch
+        # Consecutive items of one kind at a time: the samples between two events are
+        # flattened in one call (no per-sample dispatch), at most a batch's room at once.
+        for kind, group in groupby(items, type):
+            if kind is tuple:
+                pending = list(group)
+                start = 0
+                while start < len(pending):
+                    room = max_batch - len(rows) - len(events)
+                    rows += sample_rows(pending[start : start + room], flags, self._malformed)
+                    start += room
+                    if len(rows) + len(events) >= max_batch:
+                        self._commit(rows, events, since)
+                        rows, events = [], []
+            elif kind is _EventItem:
+                for item in group:
+                    events.append(item.values)
+                    if len(rows) + len(events) >= max_batch:
+                        self._commit(rows, events, since)
+                        rows, events = [], []
             else:
-                markers.append(item)
-            if len(rows) + len(events) >= self.max_batch:
-                self._commit(rows, events, since)
-                rows, events = [], []
+                markers += group
         if rows or events:
             self._commit(rows, events, since)
         for m in markers:
             m.set()
 
+    def _malformed(self, item: tuple[int, Sample], exc: Exception) -> None:
+        """Count and log a sample ``sample_rows`` refused (wrong shapes, types or values)."""
+        self._rejected += 1
+        log.error("rejected a malformed sample of trial %s: %r", item[0], exc)
+
     def _insert(self, conn: Connection, rows: Sequence[tuple[Any, ...]], events: list[Any]) -> None:
         if rows:
+            raw = conn.connection.driver_connection
+            assert raw is not None
             if self.insert_method == "copy":
-                raw = conn.connection.driver_connection
-                assert raw is not None
                 with raw.cursor() as cur, cur.copy(self._copy_sql) as copy:
                     copy.set_types(self._copy_types)
                     for r in rows:
                         copy.write_row(r)
             else:
-                conn.exec_driver_sql(self._insert_sql, list(rows))
+                # The driver's own executemany on the transaction's connection: the same
+                # statement and transaction as ``exec_driver_sql``, without its layers
+                # (the driver's errors are classified by ``_is_permanent`` just the same).
+                cur = raw.cursor()
+                try:
+                    cur.executemany(self._insert_sql, rows)
+                finally:
+                    cur.close()
         if events:
             conn.execute(insert(Event), events)
 
