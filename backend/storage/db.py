@@ -20,6 +20,7 @@ import json
 import logging
 import math
 import os
+import sqlite3
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -97,6 +98,14 @@ def json_dumps(value: Any) -> str:
         return json.dumps(_finite_json(plain), **opts)
 
 
+#: SQLite's driver adapter for None: returns None (bound as NULL, as without it). Without
+#: one, the driver looks for one on every NULL parameter, and failing to find it costs an
+#: AttributeError raised and cleared inside it (a samples row binds about three NULLs:
+#: about 1 us of the row's ~7 us insert). ``{}.get`` is a C callable returning None.
+_NO_ADAPTERS: dict[Any, None] = {}
+_NONE_AS_NULL = _NO_ADAPTERS.get
+
+
 def make_engine(
     url: str | URL | None = None,
     *,
@@ -115,6 +124,8 @@ def make_engine(
     u = normalize_url(url if url is not None else default_database_url())
     kwargs.setdefault("json_serializer", json_dumps)
     if u.get_backend_name() == "sqlite":
+        # Process-wide, and the same values stored: None binds as NULL either way.
+        sqlite3.register_adapter(type(None), _NONE_AS_NULL)
         if u.database and u.database != ":memory:" and not u.database.startswith("file:"):
             Path(u.database).parent.mkdir(parents=True, exist_ok=True)
         connect_args = dict(kwargs.pop("connect_args", {}))
