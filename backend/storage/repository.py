@@ -17,11 +17,11 @@ from __future__ import annotations
 import datetime as dt
 import logging
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from typing import Any
 
 import numpy as np
-from sqlalchemy import Connection, Engine, case, false, insert, select, update
+from sqlalchemy import Connection, Engine, Select, bindparam, case, false, insert, select, update
 from sqlalchemy.orm import Session
 
 from backend.crash_points import START_TRIAL_COMMITTED, START_TRIAL_UNCOMMITTED, crash_point
@@ -243,21 +243,48 @@ class Repository:
         grasping = case((s.grasp_phase == GraspPhase.IDLE.value, 0), else_=1)
         stmt = (
             select(s.t, s.alpha, s.theta_d, s.p_tcp_x, s.p_tcp_y, s.p_tcp_z, grasping)
-            .where(s.trial_id == trial_id, s.before_start == false())
+            .where(s.trial_id == bindparam("trial_id"), s.before_start == false())
             .order_by(s.tick)
         )
         measures = TrialMeasures()
         with self.engine.connect() as conn:
-            result = conn.execution_options(stream_results=True, yield_per=self.chunk_rows).execute(
-                stmt
-            )
-            for chunk in result.partitions():
+            if self.engine.dialect.name == "sqlite":
+                chunks = self._sqlite_chunks(conn, stmt, trial_id)
+            else:
+                result = conn.execution_options(
+                    stream_results=True, yield_per=self.chunk_rows
+                ).execute(stmt, {"trial_id": trial_id})
                 # Plain tuples: numpy probes a Row for the array protocols, and each
                 # probe of a Row raises and catches inside SQLAlchemy (about 50x slower).
-                a = np.array([tuple(row) for row in chunk], dtype=float)  # None -> nan
+                chunks = ([tuple(row) for row in chunk] for chunk in result.partitions())
+            for chunk in chunks:
+                a = np.array(chunk, dtype=float)  # None -> nan
                 if a.shape[0]:
                     measures.add(a[:, 0], a[:, 1], a[:, 2], a[:, 3:6], a[:, 6])
         return measures.result()
+
+    def _sqlite_chunks(
+        self, conn: Connection, stmt: Select[Any], trial_id: int
+    ) -> Iterator[list[tuple[Any, ...]]]:
+        """The rows of ``stmt`` for ``trial_id``, ``chunk_rows`` tuples at a time.
+
+        Straight from the driver's cursor (it steps through the result as it is
+        fetched, so memory stays bounded): its rows are plain tuples already, where
+        SQLAlchemy's result builds a ``Row`` per row to be turned back into a tuple
+        (that cost more than the metrics themselves at every trial's end).
+        """
+        compiled = stmt.compile(dialect=self.engine.dialect)
+        params = compiled.construct_params({"trial_id": trial_id})
+        assert compiled.positiontup is not None  # SQLite's paramstyle is positional
+        raw = conn.connection.driver_connection
+        assert raw is not None
+        cur = raw.cursor()
+        try:
+            cur.execute(str(compiled), tuple(params[name] for name in compiled.positiontup))
+            while chunk := cur.fetchmany(self.chunk_rows):
+                yield chunk
+        finally:
+            cur.close()
 
     # -- events ------------------------------------------------------------------------
 
