@@ -35,6 +35,7 @@ from backend.stats import percentiles
 from backend.storage.db import make_engine, upgrade
 from backend.storage.models import SAMPLE_COLUMNS, Trial
 from backend.storage.repository import Repository
+from backend.storage.rows import sample_rows
 from backend.storage.writer import InsertMethod, SampleWriter
 
 log = logging.getLogger(__name__)
@@ -357,6 +358,10 @@ class _SampleFactory:
         )
 
 
+#: Samples per transaction in the writer bench's split phase (a simulated cohort's batch).
+_SPLIT_BATCH = 200
+
+
 def bench_writer(
     seconds: float = 5.0,
     rate_hz: float = 500.0,
@@ -376,8 +381,11 @@ def bench_writer(
     commit-lag bound of the batches (ms). Phase 2, ``seconds`` s: samples
     enqueued as fast as a thread can make them (at most 5 000 waiting);
     reports the sustained committed rate (samples/s) and that rate as a
-    multiple of ``rate_hz``. The database is a temporary SQLite file unless
-    ``url`` is given (its trial rows are deleted after).
+    multiple of ``rate_hz``. Phase 3: four times phase 1's samples flattened to
+    rows (``sample_rows``) and then inserted (the writer's insert, one transaction
+    per 200), each step timed apart in CPU time; reports µs per sample of each. The
+    database is a temporary SQLite file unless ``url`` is given (its trial rows are
+    deleted after).
     """
     tmp = None
     if url is None:
@@ -483,6 +491,30 @@ def bench_writer(
             "commit_lag_ms": percentiles(lags, 50, 99) | {"max": stats.max_commit_lag_ms},
         }
         _say(progress, f"  {rate:,.0f} samples/s committed = {rate / rate_hz:.0f}x {rate_hz:g} Hz")
+
+        # Phase 3: the writer thread's two steps per sample, apart (CPU time of this thread).
+        n_split = 4 * n
+        _say(progress, f"flattening and inserting {n_split:,} samples apart ...")
+        writer = SampleWriter(engine, interval_s=interval_s, insert_method=insert_method)
+        tid = new_trial()
+        items = [(tid, make(i, period)) for i in range(n_split)]
+        flags = writer._flags
+        c0 = time.thread_time()
+        batches = [
+            sample_rows(items[i : i + _SPLIT_BATCH], flags) for i in range(0, n_split, _SPLIT_BATCH)
+        ]
+        c1 = time.thread_time()
+        for rows in batches:
+            with engine.begin() as conn:
+                writer._insert(conn, rows, [])
+        c2 = time.thread_time()
+        writer.close(timeout=30.0)
+        figures["per_sample_us"] = {
+            "samples": n_split,
+            "batch": _SPLIT_BATCH,
+            "flatten": (c1 - c0) / n_split * 1e6,
+            "insert": (c2 - c1) / n_split * 1e6,
+        }
         return figures
     finally:
         try:

@@ -72,4 +72,6 @@ def test_bench_writer_reports_rates_and_lags():
     flat = figures["flat_out"]
     assert flat["samples"] > 200 and flat["samples_per_s"] > 0
     assert flat["x_rate_hz"] == flat["samples_per_s"] / 500.0
+    split = figures["per_sample_us"]
+    assert split["samples"] == 800 and split["flatten"] > 0 and split["insert"] > 0
     assert lines
