@@ -271,7 +271,7 @@ class Repository:
         Straight from the driver's cursor (it steps through the result as it is
         fetched, so memory stays bounded): its rows are plain tuples already, where
         SQLAlchemy's result builds a ``Row`` per row to be turned back into a tuple
-        (that cost more than the metrics themselves at every trial's end).
+        (a third of ``compute_metrics``'s instructions per sample, at every trial's end).
         """
         compiled = stmt.compile(dialect=self.engine.dialect)
         params = compiled.construct_params({"trial_id": trial_id})
