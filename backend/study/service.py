@@ -754,16 +754,16 @@ class StudyService:
     def _on_trial_end(self, trial_id: int, status: str, grasp_success: bool | None) -> None:
         """The control service closed a trial: move its session on (supervisor thread)."""
         with self._lock:
-            for row in self.store.sessions("active"):
-                if row.state.stage == "running" and row.state.trial_id == trial_id:
-                    action = Action(
-                        "trial_ended",
-                        trial_id=trial_id,
-                        status=status,
-                        grasp_success=grasp_success,
-                    )
-                    self._transition(row, action)
-                    return
+            # Only the session running this trial is read (not every active one, with its plan).
+            for row in self.store.running_sessions(trial_id):
+                action = Action(
+                    "trial_ended",
+                    trial_id=trial_id,
+                    status=status,
+                    grasp_success=grasp_success,
+                )
+                self._transition(row, action)
+                return
 
     def blind_sessions(self, participant_id: int | None = None) -> list[int]:
         """Active sessions (of a participant) whose experimenter is blind to alpha right now."""

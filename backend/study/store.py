@@ -13,12 +13,11 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import Connection, Engine, func, insert, select, update
+from sqlalchemy import Connection, Engine, bindparam, func, insert, select, update
 from sqlalchemy.exc import IntegrityError
 
 from backend.storage.models import (
     PARTICIPANT_COLUMNS,
-    SESSION_COLUMNS,
     Event,
     Participant,
     StudySession,
@@ -78,6 +77,8 @@ class StudyStore:
 
     def __init__(self, engine: Engine) -> None:
         self.engine = engine
+        #: Each participant's parsed plan with the stored JSON it was parsed from.
+        self._plans: dict[int, tuple[Any, Plan]] = {}
 
     # -- participants ---------------------------------------------------------------------
 
@@ -148,17 +149,39 @@ class StudyStore:
     def session(self, session_id: int) -> SessionRow | None:
         """One session with its participant's plan, or None."""
         with self.engine.connect() as conn:
-            return _read_session(conn, session_id)
+            row = conn.execute(_ONE_SESSION_SELECT, {"session_id": session_id}).first()
+        return None if row is None else self._session_row(row)
+
+    def _session_row(self, row: Any) -> SessionRow:
+        """A session row (joined with its participant's code and plan) as a ``SessionRow``.
+
+        A participant's plan is drawn once and never rewritten, but parsing it is most of the
+        cost of reading a session: the parsed plan is kept per participant with the stored JSON
+        it came from, and used again only when the stored JSON read now is equal to it.
+        """
+        stored = row.participant_plan
+        known = self._plans.get(row.participant_id)
+        if known is not None and known[0] == stored:
+            plan = known[1]
+        else:
+            plan = load_plan(stored)
+            self._plans[row.participant_id] = (stored, plan)
+        return _session_from_row(row, plan)
 
     def sessions(self, status: str | None = None) -> list[SessionRow]:
         """Every session (of ``status``), oldest first."""
-        query = select(StudySession.id).order_by(StudySession.id)
+        query = _SESSION_SELECT.order_by(StudySession.id)
         if status is not None:
             query = query.where(StudySession.status == status)
         with self.engine.connect() as conn:
-            ids = list(conn.scalars(query))
-            rows = [_read_session(conn, int(i)) for i in ids]
-        return [r for r in rows if r is not None]
+            return [self._session_row(r) for r in conn.execute(query)]
+
+    def running_sessions(self, trial_id: int) -> list[SessionRow]:
+        """The active sessions running trial ``trial_id`` (one in practice), oldest first."""
+        with self.engine.connect() as conn:
+            return [
+                self._session_row(r) for r in conn.execute(_RUNNING_SELECT, {"trial_id": trial_id})
+            ]
 
     def session_ids_with_token(self, token_sha256: str) -> list[int]:
         """The sessions whose tablet token has this hash (at most one in practice)."""
@@ -380,41 +403,43 @@ def _state_columns(state: SessionState) -> dict[str, Any]:
     }
 
 
-def _read_session(conn: Connection, session_id: int) -> SessionRow | None:
-    row = conn.execute(
-        select(
-            *StudySession.__table__.c,
-            Participant.code.label("participant_code"),
-            Participant.plan.label("participant_plan"),
-        )
-        .join(Participant, Participant.id == StudySession.participant_id)
-        .where(StudySession.id == session_id)
-    ).first()
-    if row is None:
-        return None
-    cols = {c: getattr(row, c) for c in SESSION_COLUMNS}
+#: A session joined with its participant's code and plan (built once, not per read).
+_SESSION_SELECT = select(
+    *StudySession.__table__.c,
+    Participant.code.label("participant_code"),
+    Participant.plan.label("participant_plan"),
+).join(Participant, Participant.id == StudySession.participant_id)
+_ONE_SESSION_SELECT = _SESSION_SELECT.where(StudySession.id == bindparam("session_id"))
+_RUNNING_SELECT = _SESSION_SELECT.where(
+    StudySession.status == SessionStatus.ACTIVE,
+    StudySession.stage == SessionStage.RUNNING,
+    StudySession.trial_id == bindparam("trial_id"),
+).order_by(StudySession.id)
+
+
+def _session_from_row(row: Any, plan: Plan) -> SessionRow:
     state = SessionState(
-        step_index=cols["step_index"],
-        stage=SessionStage(cols["stage"]),
-        attempt=cols["attempt"],
-        trial_id=cols["trial_id"],
-        proposed_success=cols["proposed_success"],
-        paused=bool(cols["paused"]),
-        unblinded=bool(cols["unblinded"]),
+        step_index=row.step_index,
+        stage=SessionStage(row.stage),
+        attempt=row.attempt,
+        trial_id=row.trial_id,
+        proposed_success=row.proposed_success,
+        paused=bool(row.paused),
+        unblinded=bool(row.unblinded),
     )
     return SessionRow(
-        id=cols["id"],
-        participant_id=cols["participant_id"],
+        id=row.id,
+        participant_id=row.participant_id,
         participant_code=row.participant_code,
-        status=cols["status"],
+        status=row.status,
         state=state,
-        revision=cols["revision"],
-        plan=load_plan(row.participant_plan),
-        tablet_token_sha256=cols["tablet_token_sha256"],
-        tablet_paired_at=cols["tablet_paired_at"],
-        started_at=cols["started_at"],
-        updated_at=cols["updated_at"],
-        ended_at=cols["ended_at"],
+        revision=row.revision,
+        plan=plan,
+        tablet_token_sha256=row.tablet_token_sha256,
+        tablet_paired_at=row.tablet_paired_at,
+        started_at=row.started_at,
+        updated_at=row.updated_at,
+        ended_at=row.ended_at,
     )
 
 
