@@ -25,6 +25,11 @@ from tests.e2e.conftest import Server, start_server
 REPLAY_UP_MS = 240_000
 #: The replay page's software WebGL can hold the tab's main thread for seconds at a time.
 PAGE_BUSY_MS = 120_000
+#: Seconds of samples the replayed trial has at least: played at a tenth of real time, it
+#: lasts ten times that, which must outlast the busy tab's delay between Play and Pause (the
+#: check that Pause held the time needs the replay paused before its end). With 1 s, a
+#: loaded run's Pause once arrived after the replay had reached its end.
+REPLAYED_TRIAL_MIN_S = 6
 SHOTS = os.environ.get("SOALAB_SCREENSHOT_DIR")
 _SHOWN_T = re.compile(r"t = (\d+\.\d{3}) s · tick")
 
@@ -39,8 +44,10 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
     assert code == 0, f"server exited with {code} on SIGTERM:\n{srv.log()}"
 
 
-def record_trial(page: Page, server: Server, goal: str) -> int:
-    """Run a short fixed-alpha trial through the API; its id once the panel lists it ended."""
+def record_trial(page: Page, server: Server, goal: str, min_s: int = 1) -> int:
+    """Run a fixed-alpha trial of at least ``min_s`` (1-9) seconds through the API; its id
+    once the panel lists it ended."""
+    assert 1 <= min_s <= 9, min_s
     with server.api() as api:
         res = api.post(
             "/api/trials",
@@ -49,9 +56,9 @@ def record_trial(page: Page, server: Server, goal: str) -> int:
         assert res.status_code == 201, res.text
         trial_id = int(res.json()["id"])
     expect(page.get_by_test_id("state")).to_have_text("running", timeout=30_000)
-    # At least a second of samples: the live line ends with the elapsed time.
+    # At least min_s seconds of samples: the live line ends with the elapsed time.
     expect(page.get_by_test_id("live-trial")).to_have_text(
-        re.compile(r" [1-9]\d*\.\d s$"), timeout=PAGE_BUSY_MS
+        re.compile(rf" ([{min_s}-9]|[1-9]\d+)\.\d s$"), timeout=PAGE_BUSY_MS
     )
     with server.api() as api:
         assert api.post("/api/trials/current/stop", json={"status": "ok"}).status_code == 200
@@ -80,7 +87,7 @@ def test_replay_from_the_panel_shows_its_controls_and_plot_and_scrubs(
     expect(page.get_by_test_id("state")).to_have_text("idle", timeout=30_000)
 
     first = record_trial(page, server, "far")
-    second = record_trial(page, server, "near")
+    second = record_trial(page, server, "near", min_s=REPLAYED_TRIAL_MIN_S)
 
     # Replay one trial: a new tab with the replay page.
     with page.expect_popup(timeout=REPLAY_UP_MS) as popup:
