@@ -245,6 +245,9 @@ class ControlService:
         self._trial_end_listeners: list[Callable[[int, str, bool | None], None]] = []
         self.store = store
         self.clock: Clock = clock or RealTimeClock()
+        # A clock that idles until there is work (a simulated cohort's, between trials) has a
+        # ``wake()``: every intent calls it, so the intent runs at the next tick.
+        self._wake_clock: Callable[[], None] = getattr(self.clock, "wake", None) or _no_wake
         self.settings_snapshot = settings_snapshot or {}
         #: The participant's input: the driving lease and the driver's newest input.
         self.hub = hub if hub is not None else InputHub(self.clock.now)
@@ -310,6 +313,7 @@ class ControlService:
             with contextlib.suppress(ServiceError):  # no trial was running
                 self.submit(self._end_trial_intent("interrupted")).result(timeout_s)
             self.loop.request_stop()
+            self._wake_clock()
             self._thread.join(timeout_s)
         elif self._trial is not None:
             self._end_trial_now("interrupted")
@@ -397,6 +401,7 @@ class ControlService:
             future.set_exception(ServiceError("the control loop is not running"))
             return future
         self._intents.put((intent, future))
+        self._wake_clock()
         return future
 
     def _apply_intents(self, t: float) -> None:
@@ -1018,6 +1023,10 @@ GRASP_REFUSAL_SHOWN_S = 3.0
 
 def _finite(x: float) -> float | None:
     return x if math.isfinite(x) else None
+
+
+def _no_wake() -> None:
+    """The wake of a clock that does not idle: nothing to do."""
 
 
 def wait_until(predicate: Callable[[], bool], timeout_s: float, poll_s: float = 0.01) -> bool:

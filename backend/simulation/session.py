@@ -11,9 +11,11 @@ duplicates apply). It writes nothing to the tables itself.
 
 ``PacedClock`` is the simulated clock of a cohort: time jumps from tick to
 tick while a trial runs (as fast as the machine computes), and between trials
-waits one tick's wall time at each tick (the idle arm at real speed), so that an
-idle loop leaves the processor to the study service's database work: the
-closing of a trial, the tablet's answers and the next trial's set-up.
+ticks only when the study service hands the control thread work (arming the
+next trial, starting it): an idle loop leaves the processor to the study
+service's database work (the closing of a trial, the tablet's answers, the next
+trial's set-up), and how long that work takes in wall time changes nothing in
+the samples. The same seed gives the same trials, sample for sample.
 """
 
 from __future__ import annotations
@@ -39,6 +41,8 @@ log = logging.getLogger(__name__)
 TABLET_BASE_URL = "http://simulated-tablet.invalid"
 #: Wall seconds a trial may take before the session gives up on it (a stuck loop).
 TRIAL_WALL_TIMEOUT_S = 600.0
+#: Wall seconds an idle loop waits for work before it ticks anyway (see ``PacedClock``).
+IDLE_WAIT_S = 0.5
 #: The reason logged with the re-run of a trial that was cut.
 RERUN_REASON = "simulated cohort: the trial was cut; run it again"
 
@@ -48,23 +52,40 @@ class SessionStuckError(RuntimeError):
 
 
 class PacedClock(SimulatedClock):
-    """Simulated time: jumps during a trial, waits ``idle_wall_s`` per tick between trials.
+    """Simulated time: jumps during a trial; between trials, one tick per piece of work.
 
-    The default is the service's tick (2 ms): with less, the idle arm's physics
-    took half a core from the closing of each trial (a fifth of the ticks of a
-    session were idle ones at 0.5 ms).
+    Between trials the loop has nothing to compute but the control service's
+    intents (arm, start, stop, reset): ``sleep_until`` waits for the next one
+    (the service calls ``wake`` with each), then jumps. The number of ticks
+    between two trials, and with it the arm's state and the loop time at each
+    start, is then the same in every run of the same seed; with the idle arm
+    ticking at wall pace instead, it depended on how long the study's database
+    work took. A wait longer than ``idle_wait_s`` (wall) ticks anyway, in case
+    something waits for the loop without an intent, and is counted in
+    ``idle_timeouts``; such a tick makes the run depend on wall time again.
     """
 
-    def __init__(self, idle_wall_s: float = 0.002) -> None:
+    def __init__(self, idle_wait_s: float = IDLE_WAIT_S) -> None:
         super().__init__()
-        self.idle_wall_s = idle_wall_s
+        self.idle_wait_s = idle_wait_s
         #: Is a trial running now (set once the control service exists).
         self.busy: Callable[[], bool] = lambda: False
+        #: Idle waits that ended without work (see the class's docstring).
+        self.idle_timeouts = 0
+        self._work = threading.Event()
+
+    def wake(self) -> None:
+        """Work for the control thread (an intent) is queued: tick now (any thread)."""
+        self._work.set()
 
     def sleep_until(self, deadline: float) -> None:
-        """Jump to ``deadline``; between trials, first give the processor away a moment."""
+        """Jump to ``deadline``; between trials, first wait for work."""
         if not self.busy():
-            time.sleep(self.idle_wall_s)
+            if not self._work.wait(self.idle_wait_s):
+                self.idle_timeouts += 1
+            # Work queued after the wait returned runs at this tick too: the intents are
+            # applied after this returns.
+            self._work.clear()
         super().sleep_until(deadline)
 
 
