@@ -3,11 +3,12 @@
 The main process opens the database (migrated to head; trials a cut run left
 ``running`` are marked interrupted, and their sessions recovered by the
 runner, so that they wait for a re-run), enrols the participants (codes
-``SIM001`` …, each seed drawn from the cohort's seed: the same seed and N give
-the same plans and answers) and hands them to K worker processes. Each worker
-runs a control service on the twin with a simulated clock (``PacedClock``)
-and a study service of its own on the same database, and takes one
-participant after another (``SessionDriver``). Progress comes back on a
+``SIM001`` …, each seed drawn from the cohort's seed) and hands them to K
+worker processes. Each worker takes one participant after another
+(``SessionDriver``), each on a control service of its own (a new twin, a
+simulated clock from 0: ``PacedClock``) and a study service on the same
+database. The same seed and N give the same plans, answers and trials, sample
+for sample, whichever worker ran whom. Progress comes back on a
 queue: the main process draws a bar on stderr.
 
 Ctrl-C stops cleanly: each worker stops its running trial (it is stored
@@ -171,7 +172,7 @@ def _worker(
     events: Any,
     stop: Any,
 ) -> None:
-    """One worker process: a control service and a study service, participant after participant."""
+    """One worker process: participant after participant, each on a control service of its own."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the main process stops us through ``stop``
     from backend.control.loop import LoopConfig  # noqa: PLC0415
     from backend.control.service import ControlService  # noqa: PLC0415
@@ -200,19 +201,9 @@ def _worker(
     robot = TwinRobot(control_rate_hz=control_rate_hz)
     config = LoopConfig(rate_hz=robot.control_rate_hz)
     sticks = TrialSticks(config.v_max)
-    clock = PacedClock()
-    control = ControlService(
-        robot,
-        store,
-        config=config,
-        clock=clock,
-        rehearsal=True,
-        scripted=sticks,
-        settings_snapshot={"simulated_cohort": True, "control_rate_hz": control_rate_hz},
-    )
-    clock.busy = lambda: control.current_trial_id is not None
     events.put(("baseline", index, physics_only_rtf(robot)))
-    study = StudyService(StudyStore(engine), control)
+    robot.disconnect()  # each session connects afresh: a new twin, as the first one had
+    study_store = StudyStore(engine)
     trial_table = store
 
     def trial_field(name: str) -> Callable[[int], float | None]:
@@ -223,13 +214,33 @@ def _worker(
 
         return read
 
-    driver = SessionDriver(
-        study,
-        control,
-        sticks,
-        trial_duration=trial_field("duration_s"),
-        trial_theta_d=trial_field("theta_d_mean_rad"),
-    )
+    def session_services() -> tuple[ControlService, SessionDriver]:
+        """A control service of the session's own (a new twin, loop time from 0) and its driver.
+
+        A participant's trials are then the same whichever worker runs them, and after
+        whom: a service carried over would start each session at the loop time (and from
+        the loop state) the worker's previous participants left.
+        """
+        clock = PacedClock()
+        control = ControlService(
+            robot,
+            store,
+            config=config,
+            clock=clock,
+            rehearsal=True,
+            scripted=sticks,
+            settings_snapshot={"simulated_cohort": True, "control_rate_hz": control_rate_hz},
+        )
+        clock.busy = lambda: control.current_trial_id is not None
+        driver = SessionDriver(
+            StudyService(study_store, control),
+            control,
+            sticks,
+            trial_duration=trial_field("duration_s"),
+            trial_theta_d=trial_field("theta_d_mean_rad"),
+        )
+        return control, driver
+
     stop_flag = threading.Event()
 
     def watch_stop() -> None:
@@ -237,7 +248,6 @@ def _worker(
         stop_flag.set()
 
     threading.Thread(target=watch_stop, name="soalab-cohort-stop", daemon=True).start()
-    control.start()
     try:
         while not stop_flag.is_set():
             try:
@@ -252,15 +262,19 @@ def _worker(
             def on_trial(done: TrialDone, code: str = code) -> None:
                 events.put(("trial", index, code, done.status, done.duration_s))
 
-            finished = driver.run(
-                job.participant_id, participant, on_trial=on_trial, stop=stop_flag
-            )
+            control, driver = session_services()
+            control.start()
+            try:
+                finished = driver.run(
+                    job.participant_id, participant, on_trial=on_trial, stop=stop_flag
+                )
+            finally:
+                control.shutdown()
             events.put(("participant", index, job.code, finished))
     except BaseException as exc:
         events.put(("error", index, f"{type(exc).__name__}: {exc}"))
         raise
     finally:
-        control.shutdown()
         store.close()
         wall = time.perf_counter() - wall0
         cpu = time.process_time() - cpu0

@@ -21,7 +21,14 @@ from sqlalchemy.exc import OperationalError
 from backend.analysis.run import analyze_store
 from backend.simulation.cohort import CohortError, participant_code, run_cohort
 from backend.storage.db import make_engine
-from backend.storage.models import Participant, StudySession, SurveyResponse, Trial
+from backend.storage.models import (
+    SAMPLE_COLUMNS,
+    Participant,
+    SampleRow,
+    StudySession,
+    SurveyResponse,
+    Trial,
+)
 from backend.storage.store import DatabaseTrialStore
 from backend.study.plan import draw_plan
 from backend.study.store import StudyStore
@@ -45,6 +52,37 @@ def _answers(url: str) -> dict[tuple[str, str, str], str]:
     finally:
         engine.dispose()
     return {(code, step, item): raw for code, step, item, raw in rows}
+
+
+def _samples_by_step(url: str) -> dict[tuple[str, str | None, int], list[tuple[Any, ...]]]:
+    """Every trial's samples, keyed by (participant code, step, attempt at that step from 0).
+
+    Trial ids differ from run to run (two workers take turns); these keys do not. Flags
+    are compared as 0/1 (SQLite stores integers, PostgreSQL booleans), floats exactly.
+    """
+    columns = [getattr(SampleRow, c) for c in SAMPLE_COLUMNS if c != "trial_id"]
+    engine = make_engine(url)
+    out: dict[tuple[str, str | None, int], list[tuple[Any, ...]]] = {}
+    try:
+        with engine.connect() as conn:
+            trials = conn.execute(
+                select(Trial.id, Participant.code, Trial.step)
+                .join(StudySession, StudySession.id == Trial.session_id)
+                .join(Participant, Participant.id == StudySession.participant_id)
+                .order_by(Trial.id)
+            ).all()
+            attempts: dict[tuple[str, str | None], int] = {}
+            for trial_id, code, step in trials:
+                n = attempts[code, step] = attempts.get((code, step), -1) + 1
+                rows = conn.execute(
+                    select(*columns).where(SampleRow.trial_id == trial_id).order_by(SampleRow.tick)
+                ).all()
+                out[code, step, n] = [
+                    tuple(int(v) if isinstance(v, bool) else v for v in row) for row in rows
+                ]
+    finally:
+        engine.dispose()
+    return out
 
 
 def _check_sessions_complete(url: str, participants: int) -> None:
@@ -93,6 +131,15 @@ def test_three_participants_on_sqlite_and_postgresql_give_the_same_answers(
     answers = _answers(sqlite_url)
     assert len(answers) == 3 * ANSWERS_PER_SESSION
     assert _answers(pg_url) == answers
+    # ... and the same trials, sample for sample: the idle loop between trials ticks only
+    # for the study's requests, so wall time (the database's, the other worker's) is not in
+    # the data.
+    samples = _samples_by_step(sqlite_url)
+    assert len(samples) >= 3 * 31 and all(samples.values())
+    pg_samples = _samples_by_step(pg_url)
+    assert pg_samples.keys() == samples.keys()
+    differing = [key for key in samples if pg_samples[key] != samples[key]]
+    assert not differing, f"{len(differing)} of {len(samples)} trials differ, e.g. {differing[:3]}"
     # The export passes the analysis: every planned test has its data.
     report = _analysis(sqlite_url, tmp_path / "report")
     assert [row["n"] for row in report["rq1"]["by_delta"]] == [3] * 5
