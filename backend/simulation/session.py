@@ -41,8 +41,6 @@ log = logging.getLogger(__name__)
 TABLET_BASE_URL = "http://simulated-tablet.invalid"
 #: Wall seconds a trial may take before the session gives up on it (a stuck loop).
 TRIAL_WALL_TIMEOUT_S = 600.0
-#: Wall seconds an idle loop waits for work before it ticks anyway (see ``PacedClock``).
-IDLE_WAIT_S = 0.5
 #: The reason logged with the re-run of a trial that was cut.
 RERUN_REASON = "simulated cohort: the trial was cut; run it again"
 
@@ -56,22 +54,20 @@ class PacedClock(SimulatedClock):
 
     Between trials the loop has nothing to compute but the control service's
     intents (arm, start, stop, reset): ``sleep_until`` waits for the next one
-    (the service calls ``wake`` with each), then jumps. The number of ticks
-    between two trials, and with it the arm's state and the loop time at each
-    start, is then the same in every run of the same seed; with the idle arm
-    ticking at wall pace instead, it depended on how long the study's database
-    work took. A wait longer than ``idle_wait_s`` (wall) ticks anyway, in case
-    something waits for the loop without an intent, and is counted in
-    ``idle_timeouts``; such a tick makes the run depend on wall time again.
+    (the service calls ``wake`` with each, and at its shutdown), then jumps. The
+    number of ticks between two trials, and with it the arm's state and the
+    loop time at each start, is then the same in every run of the same seed;
+    with the idle arm ticking at wall pace instead, it depended on how long the
+    study's database work took. The wait has no timeout for the same reason: a
+    tick after, say, half a second without work put one session of a loaded
+    24-participant run one tick later in loop time than the same session of an
+    unloaded run.
     """
 
-    def __init__(self, idle_wait_s: float = IDLE_WAIT_S) -> None:
+    def __init__(self) -> None:
         super().__init__()
-        self.idle_wait_s = idle_wait_s
         #: Is a trial running now (set once the control service exists).
         self.busy: Callable[[], bool] = lambda: False
-        #: Idle waits that ended without work (see the class's docstring).
-        self.idle_timeouts = 0
         self._work = threading.Event()
 
     def wake(self) -> None:
@@ -81,8 +77,7 @@ class PacedClock(SimulatedClock):
     def sleep_until(self, deadline: float) -> None:
         """Jump to ``deadline``; between trials, first wait for work."""
         if not self.busy():
-            if not self._work.wait(self.idle_wait_s):
-                self.idle_timeouts += 1
+            self._work.wait()
             # Work queued after the wait returned runs at this tick too: the intents are
             # applied after this returns.
             self._work.clear()
