@@ -20,6 +20,7 @@ the one in flight resumes at its step.
 from __future__ import annotations
 
 import contextlib
+import gc
 import logging
 import multiprocessing as mp
 import os
@@ -270,6 +271,11 @@ def _worker(
                 )
             finally:
                 control.shutdown()
+                # The loop froze everything alive at its start (``gc.freeze``), this service
+                # too, which only cycles reach: give it back to the collector before the next.
+                del control, driver
+                gc.unfreeze()
+                gc.collect()
             events.put(("participant", index, job.code, finished))
     except BaseException as exc:
         events.put(("error", index, f"{type(exc).__name__}: {exc}"))
