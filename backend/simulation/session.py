@@ -20,6 +20,7 @@ the samples. The same seed gives the same trials, sample for sample.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
@@ -31,7 +32,7 @@ from backend.control.service import ControlService, TrialSpec
 from backend.inputs.scripted import ScriptedParticipant
 from backend.simulation.participant import SimulatedParticipant
 from backend.study import runner
-from backend.study.service import StudyService
+from backend.study.service import ConflictError, StudyService
 from backend.vocabulary import AlphaMode
 from sim.tasks import goal_position
 
@@ -220,8 +221,11 @@ class SessionDriver:
         deadline = time.monotonic() + TRIAL_WALL_TIMEOUT_S
         while not self._ended.wait(0.05):
             if stop is not None and stop.is_set():
+                # The trial may end by itself between the check and the stop: then the
+                # session has moved on and there is nothing to stop.
                 if self.control.current_trial_id == trial_id:
-                    self.study.apply(sid, "stop_trial")
+                    with contextlib.suppress(ConflictError):
+                        self.study.apply(sid, "stop_trial")
                 self._ended.wait(10.0)
                 return None
             if time.monotonic() > deadline:
