@@ -310,11 +310,13 @@ class ControlService:
     def shutdown(self, timeout_s: float = 10.0) -> None:
         """End a running trial as interrupted, stop the loop and the arm, close storage work."""
         if self._thread is not None and self._thread.is_alive():
-            with contextlib.suppress(ServiceError):  # no trial was running
-                self.submit(self._end_trial_intent("interrupted")).result(timeout_s)
-            self.loop.request_stop()
-            self._wake_clock()
-            self._thread.join(timeout_s)
+            try:
+                with contextlib.suppress(ServiceError):  # no trial was running
+                    self.submit(self._end_trial_intent("interrupted")).result(timeout_s)
+            finally:  # a loop too busy to end the trial in time is stopped all the same
+                self.loop.request_stop()
+                self._wake_clock()
+                self._thread.join(timeout_s)
         elif self._trial is not None:
             self._end_trial_now("interrupted")
         if self._supervisor is not None:
