@@ -25,6 +25,13 @@ of any interrupted trial), a ``robot_fault`` event says why, the live state
 says the loop is not running, and a new control process is started, which
 connects the robot afresh and holds the arm still. On the twin the arm is
 stopped with its process; a real arm stops as its driver's link drops.
+
+A control process that is alive but hung (it has sent nothing, or its loop has
+not ticked, for ``HUNG_AFTER_S``) is killed, and then handled as a dead one: a
+loop stuck in a driver call commands nothing, and a participant must not go on
+driving an arm that no longer listens. The watch counts only time in which this
+process could itself read the pipe: when this side was held up (a long parse
+holding its GIL), the wait starts again.
 """
 
 from __future__ import annotations
@@ -74,6 +81,13 @@ START_TIMEOUT_S = 90.0
 CALL_MARGIN_S = 2.0
 #: Waited before a dead control process is started again (s).
 RESTART_DELAY_S = 0.5
+#: A running control process that sends nothing, or whose loop does not tick, for this long
+#: (s) is hung, and is killed (about 1,500 missed ticks: far beyond a pause of the machine).
+HUNG_AFTER_S = 3.0
+#: How often the watch looks (s); a look this much later than due means this side was held
+#: up, and the watch starts its wait again.
+HUNG_CHECK_S = 0.1
+HUNG_CHECK_LATE_S = 0.5
 
 
 class ForwardingHub(InputHub):
@@ -189,6 +203,20 @@ class _Child:
         self.pending: dict[int, Future[Any]] = {}
         self.ready: Future[dict[str, Any]] = Future()
         self.bye = threading.Event()
+        #: Monotonic time of the last message from it, and of the last sign its loop ticked
+        #: (a newer loop time in the live state, or a loop that says it is not running).
+        self.heard_at = time.monotonic()
+        self.ticked_at = self.heard_at
+        self.loop_t: float | None = None
+        #: Why the watch killed it (None: it was not killed for hanging).
+        self.hung: str | None = None
+
+    def progress(self, snapshot: Mapping[str, Any]) -> None:
+        """Note the loop's progress from a live state the process sent."""
+        t = snapshot.get("t")
+        if t != self.loop_t or not snapshot.get("loop_running", True):
+            self.loop_t = t
+            self.ticked_at = time.monotonic()
 
 
 class ControlProcess:
@@ -263,6 +291,9 @@ class ControlProcess:
             process.kill()
             process.join(5.0)
             raise ServiceError(f"the control process did not start: {exc}") from exc
+        threading.Thread(
+            target=self._watch, args=(child,), name="control-watch", daemon=True
+        ).start()
         self.starts += 1
         self.robot = RobotInfo(info["robot"])
         self.loop = LoopInfo(info["config"])
@@ -342,6 +373,30 @@ class ControlProcess:
             child.pending.pop(req, None)
             raise ServiceError(f"the control process did not answer {name} in time") from exc
 
+    def _watch(self, child: _Child) -> None:
+        """Kill ``child`` if it hangs (see the module's docstring); return when it ends."""
+        looked = time.monotonic()
+        while not child.bye.wait(HUNG_CHECK_S):
+            now = time.monotonic()
+            if self._closing or child.conn.closed:
+                return
+            if now - looked > HUNG_CHECK_LATE_S:
+                # This side was held up: the pipe may hold news that could not be read yet.
+                child.heard_at = child.ticked_at = now
+            looked = now
+            silent_s, still_s = now - child.heard_at, now - child.ticked_at
+            if max(silent_s, still_s) < HUNG_AFTER_S:
+                continue
+            child.hung = (
+                f"the control process sent nothing for {silent_s:.1f} s"
+                if silent_s >= HUNG_AFTER_S
+                else f"the control loop did not tick for {still_s:.1f} s"
+            )
+            log.error("%s: it is hung; killing it", child.hung)
+            with contextlib.suppress(Exception):
+                child.process.kill()
+            return
+
     def _receive(self, child: _Child) -> None:
         try:
             while True:
@@ -352,6 +407,7 @@ class ControlProcess:
                 except Exception:  # a message that cannot be read: the rest still can
                     log.exception("a message from the control process could not be read")
                     continue
+                child.heard_at = time.monotonic()
                 for msg in batch:
                     try:
                         self._handle(child, msg)
@@ -375,9 +431,11 @@ class ControlProcess:
             self.store.add_event(event_kind, trial_id=trial_id, t=t, detail=detail)
         elif kind == "snapshot":
             self._snapshot = msg[1]
+            child.progress(msg[1])
         elif kind == "reply":
             _, req, ok, value, snapshot = msg
             self._snapshot = snapshot
+            child.progress(snapshot)
             future = child.pending.pop(req, None)
             if future is not None:
                 if ok:
@@ -445,7 +503,11 @@ class ControlProcess:
             return
         with contextlib.suppress(Exception):
             child.process.kill()
-        reason = f"the control process stopped (exit code {code}); the arm was stopped"
+        reason = (
+            f"the control process stopped (exit code {code}); the arm was stopped"
+            if child.hung is None
+            else f"the control process hung ({child.hung}) and was stopped; the arm was stopped"
+        )
         self.last_exit = reason
         log.error("%s; starting a new one", reason)
         self._snapshot = {

@@ -6,6 +6,7 @@ and the 3D views run in the control process it starts.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -18,6 +19,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from backend.bench_stress import MachineBaseline
+from backend.control.process import HUNG_AFTER_S, _Child
 from backend.main import create_app
 from backend.runtime import Runtime
 from backend.vocabulary import EventKind
@@ -169,6 +171,49 @@ def test_a_killed_control_process_interrupts_the_trial_and_is_replaced(
     _wait(lambda: client.get(f"/api/trials/{second}").json()["status"] == "ok", 10, "close")
 
 
+def test_a_hung_control_process_is_killed_interrupts_the_trial_and_is_replaced(
+    client: TestClient,
+) -> None:
+    rt = _runtime(client)
+    _stop_if_running(client)
+    trial_id = _start(client)
+    time.sleep(0.5)
+    before = client.get("/api/state").json()["control_process"]
+    # Alive, but neither ticking nor answering: as a loop stuck in a driver call looks.
+    os.kill(before["pid"], signal.SIGSTOP)
+    stopped_at = time.monotonic()
+    try:
+        _wait(
+            lambda: client.get(f"/api/trials/{trial_id}").json()["status"] == "interrupted",
+            HUNG_AFTER_S + 15,
+            "the hung process's trial closed as interrupted",
+        )
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(before["pid"], signal.SIGCONT)  # the watch failed: let it go on
+    # Not before the watch's bound: a pause shorter than it is no hang.
+    assert time.monotonic() - stopped_at >= HUNG_AFTER_S
+    state = client.get("/api/state").json()
+    assert state["trial"] is None
+    assert "hung" in (state["control_process"]["last_exit"] or "")
+    rt.store.flush(5.0)
+    faults = [e for e in rt.store.list_events(trial_id) if e["kind"] == EventKind.ROBOT_FAULT]
+    assert faults and "hung" in json.dumps(faults[-1]["detail"])
+    _wait(
+        lambda: (
+            client.get("/api/state").json()["control_process"]["starts"] == before["starts"] + 1
+            and client.get("/api/state").json()["loop_running"]
+        ),
+        90,
+        "a new control process",
+    )
+    assert client.get("/api/state").json()["control_process"]["pid"] != before["pid"]
+    second = _start(client)
+    time.sleep(0.3)
+    client.post("/api/trials/current/stop", json={"status": "ok"}).raise_for_status()
+    _wait(lambda: client.get(f"/api/trials/{second}").json()["status"] == "ok", 10, "close")
+
+
 def test_trial_end_listeners_hear_of_every_trial(client: TestClient) -> None:
     rt = _runtime(client)
     heard: list[tuple[int, str]] = []
@@ -232,3 +277,21 @@ def test_a_study_trial_is_recorded_with_its_step_and_a_killed_loop_interrupts_it
     )
     rerun = ok(act(client, sid, "rerun", reason="the control process was restarted"))
     assert (rerun["stage"], rerun["attempt"]) == ("ready", 2)
+
+
+def test_the_watch_sees_a_loop_that_stopped_ticking_while_its_process_still_talks() -> None:
+    # A loop stuck in a driver call, its process still sending the live state: the same
+    # loop time again and again is no progress; a newer one, or a loop that says it is not
+    # running (it died: the service reports that itself), is.
+    child = _Child(None, None)  # type: ignore[arg-type]
+    child.progress({"loop_running": True, "t": 1.0})
+    seen = child.ticked_at
+    time.sleep(0.01)
+    child.progress({"loop_running": True, "t": 1.0})
+    assert child.ticked_at == seen
+    child.progress({"loop_running": True, "t": 1.002})
+    assert child.ticked_at > seen
+    seen = child.ticked_at
+    time.sleep(0.01)
+    child.progress({"loop_running": False, "t": 1.002})
+    assert child.ticked_at > seen
