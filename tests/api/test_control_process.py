@@ -132,27 +132,15 @@ def test_estop_crosses_the_boundary_within_a_tick(client: TestClient) -> None:
     assert client.get("/api/state").json()["state"] == "idle"
 
 
-def test_a_killed_control_process_interrupts_the_trial_and_is_replaced(
-    client: TestClient,
-) -> None:
+def _check_replaced(client: TestClient, trial_id: int, before: dict[str, Any], reason: str) -> None:
+    """The cut trial's state and fault name ``reason``; a new process takes over, trials run."""
     rt = _runtime(client)
-    _stop_if_running(client)
-    trial_id = _start(client)
-    time.sleep(0.5)
-    before = client.get("/api/state").json()["control_process"]
-    os.kill(before["pid"], signal.SIGKILL)
-    _wait(
-        lambda: client.get(f"/api/trials/{trial_id}").json()["status"] == "interrupted",
-        10,
-        "the trial closed as interrupted",
-    )
     state = client.get("/api/state").json()
     assert state["trial"] is None
-    assert "control process stopped" in (state["control_process"]["last_exit"] or "")
+    assert reason in (state["control_process"]["last_exit"] or "")
     rt.store.flush(5.0)
     faults = [e for e in rt.store.list_events(trial_id) if e["kind"] == EventKind.ROBOT_FAULT]
-    assert faults and "control process" in json.dumps(faults[-1]["detail"])
-    # A new control process takes over, and trials run again.
+    assert faults and reason in json.dumps(faults[-1]["detail"])
     _wait(
         lambda: (
             client.get("/api/state").json()["control_process"]["starts"] == before["starts"] + 1
@@ -171,10 +159,26 @@ def test_a_killed_control_process_interrupts_the_trial_and_is_replaced(
     _wait(lambda: client.get(f"/api/trials/{second}").json()["status"] == "ok", 10, "close")
 
 
+def test_a_killed_control_process_interrupts_the_trial_and_is_replaced(
+    client: TestClient,
+) -> None:
+    _stop_if_running(client)
+    trial_id = _start(client)
+    time.sleep(0.5)
+    before = client.get("/api/state").json()["control_process"]
+    os.kill(before["pid"], signal.SIGKILL)
+    _wait(
+        lambda: client.get(f"/api/trials/{trial_id}").json()["status"] == "interrupted",
+        10,
+        "the trial closed as interrupted",
+    )
+    # A new control process takes over, and trials run again.
+    _check_replaced(client, trial_id, before, "control process stopped")
+
+
 def test_a_hung_control_process_is_killed_interrupts_the_trial_and_is_replaced(
     client: TestClient,
 ) -> None:
-    rt = _runtime(client)
     _stop_if_running(client)
     trial_id = _start(client)
     time.sleep(0.5)
@@ -193,25 +197,7 @@ def test_a_hung_control_process_is_killed_interrupts_the_trial_and_is_replaced(
             os.kill(before["pid"], signal.SIGCONT)  # the watch failed: let it go on
     # Not before the watch's bound: a pause shorter than it is no hang.
     assert time.monotonic() - stopped_at >= HUNG_AFTER_S
-    state = client.get("/api/state").json()
-    assert state["trial"] is None
-    assert "hung" in (state["control_process"]["last_exit"] or "")
-    rt.store.flush(5.0)
-    faults = [e for e in rt.store.list_events(trial_id) if e["kind"] == EventKind.ROBOT_FAULT]
-    assert faults and "hung" in json.dumps(faults[-1]["detail"])
-    _wait(
-        lambda: (
-            client.get("/api/state").json()["control_process"]["starts"] == before["starts"] + 1
-            and client.get("/api/state").json()["loop_running"]
-        ),
-        90,
-        "a new control process",
-    )
-    assert client.get("/api/state").json()["control_process"]["pid"] != before["pid"]
-    second = _start(client)
-    time.sleep(0.3)
-    client.post("/api/trials/current/stop", json={"status": "ok"}).raise_for_status()
-    _wait(lambda: client.get(f"/api/trials/{second}").json()["status"] == "ok", 10, "close")
+    _check_replaced(client, trial_id, before, "hung")
 
 
 def test_trial_end_listeners_hear_of_every_trial(client: TestClient) -> None:
