@@ -203,6 +203,8 @@ class _Child:
         self.pending: dict[int, Future[Any]] = {}
         self.ready: Future[dict[str, Any]] = Future()
         self.bye = threading.Event()
+        #: Set once its pipe's reader has ended (a goodbye, or its death): nothing to watch.
+        self.ended = threading.Event()
         #: Monotonic time of the last message from it, and of the last sign its loop ticked
         #: (a newer loop time in the live state, or a loop that says it is not running).
         self.heard_at = time.monotonic()
@@ -376,9 +378,9 @@ class ControlProcess:
     def _watch(self, child: _Child) -> None:
         """Kill ``child`` if it hangs (see the module's docstring); return when it ends."""
         looked = time.monotonic()
-        while not child.bye.wait(HUNG_CHECK_S):
+        while not child.ended.wait(HUNG_CHECK_S):
             now = time.monotonic()
-            if self._closing or child.conn.closed:
+            if self._closing:
                 return
             if now - looked > HUNG_CHECK_LATE_S:
                 # This side was held up: the pipe may hold news that could not be read yet.
@@ -388,11 +390,11 @@ class ControlProcess:
             if max(silent_s, still_s) < HUNG_AFTER_S:
                 continue
             child.hung = (
-                f"the control process sent nothing for {silent_s:.1f} s"
+                f"it sent nothing for {silent_s:.1f} s"
                 if silent_s >= HUNG_AFTER_S
-                else f"the control loop did not tick for {still_s:.1f} s"
+                else f"its loop did not tick for {still_s:.1f} s"
             )
-            log.error("%s: it is hung; killing it", child.hung)
+            log.error("the control process is hung (%s); killing it", child.hung)
             with contextlib.suppress(Exception):
                 child.process.kill()
             return
@@ -492,6 +494,7 @@ class ControlProcess:
                     log.exception("trial end listener %r failed for trial %d", listener, trial_id)
 
     def _child_ended(self, child: _Child) -> None:
+        child.ended.set()
         child.process.join(2.0 if child.bye.is_set() else 0.5)
         code = child.process.exitcode
         for future in list(child.pending.values()):

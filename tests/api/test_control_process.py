@@ -160,13 +160,14 @@ def _check_replaced(client: TestClient, trial_id: int, before: dict[str, Any], r
 
 
 def test_a_killed_control_process_interrupts_the_trial_and_is_replaced(
-    client: TestClient,
+    client: TestClient, caplog: pytest.LogCaptureFixture
 ) -> None:
     _stop_if_running(client)
     trial_id = _start(client)
     time.sleep(0.5)
     before = client.get("/api/state").json()["control_process"]
     os.kill(before["pid"], signal.SIGKILL)
+    killed_at = time.monotonic()
     _wait(
         lambda: client.get(f"/api/trials/{trial_id}").json()["status"] == "interrupted",
         10,
@@ -174,6 +175,9 @@ def test_a_killed_control_process_interrupts_the_trial_and_is_replaced(
     )
     # A new control process takes over, and trials run again.
     _check_replaced(client, trial_id, before, "control process stopped")
+    # The dead one is not watched any more: no hang is reported for it afterwards.
+    time.sleep(max(0.0, killed_at + HUNG_AFTER_S + 1.0 - time.monotonic()))
+    assert not [r for r in caplog.records if "hung" in r.getMessage()]
 
 
 def test_a_hung_control_process_is_killed_interrupts_the_trial_and_is_replaced(
